@@ -1,0 +1,1 @@
+"""aotorch: a batched PyTorch engine for Kalman-type adaptive-optics control."""

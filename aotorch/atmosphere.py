@@ -1,0 +1,554 @@
+"""Von Karman turbulence: theory, random phase screens and frozen-flow layers.
+
+Conventions (shared by the whole package):
+
+* phase in radians at the science wavelength (1.654 um); ``r0`` (m) is the
+  Fried parameter *at that wavelength*, so no chromatic scaling happens here;
+* a square pupil grid of ``n_pix`` x ``n_pix`` pixels of ``pixel_scale`` (m),
+  pixel centres at ``x_i = (i + 0.5 - n_pix / 2) * pixel_scale``;
+* arrays are indexed ``[row = y, col = x]``.
+"""
+
+from __future__ import annotations
+
+import math
+from numbers import Integral, Real
+
+import numpy as np
+import scipy.integrate
+import scipy.special
+import torch
+
+__all__ = [
+    "von_karman_psd",
+    "von_karman_covariance",
+    "von_karman_structure_function",
+    "piston_removed_variance",
+    "von_karman_screens",
+    "FrozenFlowAtmosphere",
+]
+
+# (24/5 Gamma(6/5))^{5/6}: the factor linking r0 to the Kolmogorov constant;
+# 2 * this = 6.8839 is the coefficient of D(r) = 6.88 (r / r0)^{5/3}.
+_FRIED = (24.0 / 5.0 * math.gamma(6.0 / 5.0)) ** (5.0 / 6.0)
+# Phase PSD constant, ~0.022896.
+_PSD_CONST = _FRIED * math.gamma(11.0 / 6.0) ** 2 / (2.0 * math.pi ** (11.0 / 3.0))
+# Covariance constant, ~0.08583: Gamma(11/6) / (2^{5/6} pi^{8/3}) * _FRIED.
+_COV_CONST = math.gamma(11.0 / 6.0) / (2.0 ** (5.0 / 6.0) * math.pi ** (8.0 / 3.0)) * _FRIED
+# lim_{x -> 0} x^{5/6} K_{5/6}(x) = 2^{-1/6} Gamma(5/6).
+_XK_AT_ZERO = 2.0 ** (-1.0 / 6.0) * math.gamma(5.0 / 6.0)
+
+# Levels of Lane et al. subharmonics added below the FFT grid's fundamental.
+_SUBHARMONIC_LEVELS = 3
+# Extra pixels around the pupil's path on a frozen-flow layer: one for the
+# bilinear neighbour, one so that float round-off in the path cannot index
+# outside the stored screen, one to keep the start off the edge.
+_PATH_MARGIN = 3
+# Screen elements per FFT batch; bounds the peak memory of the generator
+# (2^22 complex128 elements = 64 MiB per temporary).
+_BATCH_ELEMENTS = 2**22
+
+
+def _require_positive(name: str, value) -> float:
+    if not isinstance(value, Real) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _require_int(name: str, value, minimum: int) -> int:
+    if not isinstance(value, Integral) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def von_karman_psd(f, r0: float, L0: float):
+    r"""Von Karman phase power spectral density (rad^2 m^2).
+
+    .. math::
+        W(f) = c \, r_0^{-5/3} (f^2 + L_0^{-2})^{-11/6},\qquad
+        c = \frac{(\tfrac{24}{5}\Gamma(\tfrac65))^{5/6}\,\Gamma(\tfrac{11}{6})^2}{2\pi^{11/3}}
+          \approx 0.02290
+
+    Args:
+        f: spatial frequency modulus (cycles / m), tensor of any shape (plain
+            arithmetic, so numpy arrays and floats work too).
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+
+    Returns:
+        W(f), same shape, dtype and device as ``f``.
+    """
+    return _PSD_CONST * r0 ** (-5.0 / 3.0) * (f * f + L0 ** -2.0) ** (-11.0 / 6.0)
+
+
+def von_karman_covariance(r, r0: float, L0: float):
+    r"""Von Karman phase covariance B(r) (rad^2) at separation r (m).
+
+    .. math::
+        B(r) = \Big(\frac{L_0}{r_0}\Big)^{5/3} c_B\, x^{5/6} K_{5/6}(x),\quad
+        x = \frac{2\pi r}{L_0},\quad
+        c_B = \frac{\Gamma(\tfrac{11}{6})}{2^{5/6}\pi^{8/3}}
+              \big(\tfrac{24}{5}\Gamma(\tfrac65)\big)^{5/6} \approx 0.08583
+
+    with the exact limit :math:`B(0) = (L_0/r_0)^{5/3} c_B 2^{-1/6}\Gamma(5/6)
+    \approx 0.0863 (L_0/r_0)^{5/3}`, equal to :math:`\int_0^\infty 2\pi f W(f) df`.
+    (:math:`c_B = 2^{1/6}\Gamma(11/6)/(2\pi^{8/3})(\ldots)^{5/6}`: the factor
+    1/2 is what makes B(0) match the PSD integral.)
+
+    Evaluated with ``scipy.special.kv`` in float64 on the CPU.
+
+    Args:
+        r: separations (m), any shape; |r| is used (B is even).
+            A torch tensor gives a torch tensor of the same dtype and device;
+            a numpy array gives a numpy float64 array, a float a np.float64.
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+
+    Returns:
+        B(r), same shape as ``r``.
+    """
+    is_torch = isinstance(r, torch.Tensor)
+    r_np = r.detach().cpu().to(torch.float64).numpy() if is_torch else np.asarray(r, dtype=np.float64)
+    x = 2.0 * math.pi * np.abs(r_np) / L0
+    # kv(5/6, 0) is inf; substitute a harmless argument and patch in the limit.
+    safe_x = np.where(x > 0.0, x, 1.0)
+    xk = np.where(x > 0.0, safe_x ** (5.0 / 6.0) * scipy.special.kv(5.0 / 6.0, safe_x), _XK_AT_ZERO)
+    b = (L0 / r0) ** (5.0 / 3.0) * _COV_CONST * xk
+    if is_torch:
+        return torch.as_tensor(b).to(device=r.device, dtype=r.dtype)
+    return b
+
+
+def von_karman_structure_function(r, r0: float, L0: float):
+    r"""Von Karman phase structure function D(r) = 2 (B(0) - B(r)) (rad^2).
+
+    For r << L0, :math:`D(r) \approx 6.88 (r/r_0)^{5/3} [1 - 1.485 (r/L_0)^{1/3}]`.
+    Computed as a difference of covariances, so about
+    :math:`\log_{10}(B(0)/D(r))` significant digits are lost at tiny r
+    (3 of 16 at r = 1 cm, r0 = 0.525 m, L0 = 25 m).
+
+    Args:
+        r: separations (m), any shape; same type rules as
+            :func:`von_karman_covariance`.
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+
+    Returns:
+        D(r), same shape and type as ``r``.
+    """
+    b0 = (L0 / r0) ** (5.0 / 3.0) * _COV_CONST * _XK_AT_ZERO
+    return 2.0 * (b0 - von_karman_covariance(r, r0, L0))
+
+
+def piston_removed_variance(D: float, r0: float, L0: float) -> float:
+    r"""Expected piston-removed phase variance (rad^2) over a circular pupil.
+
+    .. math::
+        \sigma^2 = \int_0^\infty 2\pi f\, W(f)
+            \Big[1 - \Big(\frac{2 J_1(\pi D f)}{\pi D f}\Big)^2\Big] df
+          = B(0) - \int_0^\infty 2\pi f\, W(f)
+            \Big(\frac{2 J_1(\pi D f)}{\pi D f}\Big)^2 df
+
+    The second form is used: B(0) is exact and the piston integrand decays
+    as f^{-17/3} (instead of f^{-8/3}), so ``scipy.integrate.quad`` over
+    segments of width 1/D up to f = 400/D leaves a neglected tail below
+    1e-12 relative.  About 21.80 rad^2 for D = 8 m, r0 = 0.525 m, L0 = 25 m.
+
+    Args:
+        D: pupil diameter (m).
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+    """
+    D = _require_positive("D", D)
+    r0 = _require_positive("r0", r0)
+    L0 = _require_positive("L0", L0)
+
+    def piston(f: float) -> float:
+        u = math.pi * D * f
+        airy = 1.0 if u == 0.0 else 2.0 * scipy.special.j1(u) / u
+        return 2.0 * math.pi * f * von_karman_psd(f, r0, L0) * airy * airy
+
+    total = 0.0
+    for k in range(400):
+        a, b = k / D, (k + 1) / D
+        # The PSD knee at 1/L0 would otherwise sit unresolved inside a segment.
+        knee = [1.0 / L0] if a < 1.0 / L0 < b else None
+        total += scipy.integrate.quad(piston, a, b, points=knee, epsabs=0.0, epsrel=1e-12, limit=200)[0]
+    return float(von_karman_covariance(0.0, r0, L0)) - total
+
+
+def _fft_size(n: int) -> int:
+    """Smallest integer >= n whose only prime factors are 2, 3 and 5."""
+    m = max(int(n), 1)
+    while True:
+        rest = m
+        for p in (2, 3, 5):
+            while rest % p == 0:
+                rest //= p
+        if rest == 1:
+            return m
+        m += 1
+
+
+def _screen_spectrum(ny: int, nx: int, dx: float, r0: float, L0: float):
+    r"""Fourier modes of the screen generator and their variances.
+
+    Main grid (periodic ``ny`` x ``nx`` grid, spacing dx):
+    :math:`f_x = k/(n_x dx)`, :math:`f_y = l/(n_y dx)` (FFT order), variance
+    :math:`\sigma^2_{kl} = W(f_{kl})\,\Delta f_x \Delta f_y` with the f = 0
+    mode removed.  Subharmonics (Lane et al. 1992), level p = 1..3:
+    :math:`f = (m \Delta f_x / 3^p,\ n \Delta f_y / 3^p)`,
+    :math:`m, n \in \{-1, 0, 1\}`, (m, n) != (0, 0), variance
+    :math:`W(f)\,\Delta f_x \Delta f_y / 9^p`.
+
+    Returns:
+        var_main [ny, nx] (float64, CPU), and for the 8 * 3 = 24 subharmonics
+        fx_sub [24], fy_sub [24], var_sub [24] (float64, CPU).
+    """
+    dfx, dfy = 1.0 / (nx * dx), 1.0 / (ny * dx)
+    fx = torch.fft.fftfreq(nx, d=dx, dtype=torch.float64)
+    fy = torch.fft.fftfreq(ny, d=dx, dtype=torch.float64)
+    var_main = von_karman_psd(torch.hypot(fy[:, None], fx[None, :]), r0, L0) * (dfx * dfy)
+    var_main[0, 0] = 0.0
+
+    levels = torch.arange(1, _SUBHARMONIC_LEVELS + 1, dtype=torch.float64)[:, None]
+    m, n = torch.meshgrid(torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64),
+                          torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64), indexing="ij")
+    off_centre = (m != 0) | (n != 0)
+    m, n = m[off_centre][None, :], n[off_centre][None, :]
+    shrink = 3.0 ** -levels
+    fx_sub = (m * dfx * shrink).reshape(-1)
+    fy_sub = (n * dfy * shrink).reshape(-1)
+    var_sub = (von_karman_psd(torch.hypot(fx_sub, fy_sub), r0, L0)
+               * (dfx * dfy * (shrink**2).expand(-1, m.shape[1]).reshape(-1)))
+    return var_main, fx_sub, fy_sub, var_sub
+
+
+def _von_karman_rect_screens(count: int, ny: int, nx: int, dx: float, r0: float, L0: float,
+                             generator: torch.Generator) -> torch.Tensor:
+    r"""Independent Von Karman screens on a periodic ``ny`` x ``nx`` grid (rad).
+
+    .. math::
+        z(\mathbf x) = \sum_{\mathbf k} \sigma_{\mathbf k} w_{\mathbf k}
+            e^{2\pi i \mathbf f_{\mathbf k}\cdot\mathbf x}
+          + \sum_{s} \sigma_s w_s e^{2\pi i \mathbf f_s\cdot\mathbf x},
+        \qquad w = g_1 + i g_2,\ g_{1,2} \sim N(0, 1)
+
+    (modes and variances from :func:`_screen_spectrum`; the first sum is one
+    FFT).  Because the mode set is symmetric under f -> -f, Re z and Im z are
+    independent real screens with covariance :math:`\sum \sigma^2 \cos(2\pi
+    \mathbf f\cdot\Delta\mathbf x)`: each complex FFT yields two screens.
+
+    Generated on the CPU in float64, in batches of about ``_BATCH_ELEMENTS``
+    elements; the result depends only on (count, ny, nx, dx, r0, L0) and the
+    generator state.
+
+    Returns:
+        screens [count, ny, nx], float64, CPU.
+    """
+    var_main, fx_sub, fy_sub, var_sub = _screen_spectrum(ny, nx, dx, r0, L0)
+    # Real amplitudes scale the real and imaginary noise separately: a
+    # complex-by-complex product would cost several times more.
+    amp_main = var_main.sqrt()
+    amp_sub = var_sub.sqrt()
+    two_pi_i = 2j * math.pi
+    # The subharmonic sum is separable: e^{2 pi i (fx x + fy y)} = ex(x) ey(y).
+    ex = torch.exp(two_pi_i * fx_sub[:, None] * (torch.arange(nx, dtype=torch.float64) * dx))  # [24, nx]
+    ey = torch.exp(two_pi_i * fy_sub[:, None] * (torch.arange(ny, dtype=torch.float64) * dx))  # [24, ny]
+
+    n_complex = (count + 1) // 2
+    per_batch = max(1, _BATCH_ELEMENTS // (ny * nx))
+    out = torch.empty(2 * n_complex, ny, nx, dtype=torch.float64)
+    for start in range(0, n_complex, per_batch):
+        b = min(per_batch, n_complex - start)
+        field = torch.fft.fft2(torch.complex(
+            torch.randn(b, ny, nx, generator=generator, dtype=torch.float64).mul_(amp_main),
+            torch.randn(b, ny, nx, generator=generator, dtype=torch.float64).mul_(amp_main)))
+        c_sub = torch.complex(
+            torch.randn(b, amp_sub.numel(), generator=generator, dtype=torch.float64).mul_(amp_sub),
+            torch.randn(b, amp_sub.numel(), generator=generator, dtype=torch.float64).mul_(amp_sub))
+        field += (c_sub[:, :, None] * ey[None]).transpose(1, 2) @ ex
+        out[start:start + b] = field.real
+        out[n_complex + start:n_complex + start + b] = field.imag
+    return out[:count]
+
+
+def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: int, seed: int,
+                       device="cpu", dtype: torch.dtype = torch.float64, oversample: float = 2) -> torch.Tensor:
+    r"""Independent square Von Karman phase screens (rad), [count, n, n].
+
+    Drawn exactly like the layers of :class:`FrozenFlowAtmosphere`: an FFT
+    screen on a periodic grid of ``N = fft_size(ceil(oversample * n))`` pixels
+    per side plus 3 levels of Lane et al. (1992) / Johansson & Gavel (1994)
+    subharmonics, cropped to its first n x n pixels.  Covariance of the
+    generator (see :func:`_von_karman_rect_screens`):
+    :math:`E[\phi(\mathbf x)\phi(\mathbf x + \Delta)] = \sum_{\mathbf k}
+    W(f_{\mathbf k})\Delta f^2 \cos(2\pi \mathbf f_{\mathbf k}\cdot\Delta)`.
+
+    Generated on the CPU in float64 with ``torch.Generator().manual_seed(seed)``
+    (same arguments and seed -> identical screens on every device), then
+    moved to ``device`` / ``dtype``.
+
+    Args:
+        n: pixels per side.
+        pixel_scale: pixel size (m).
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+        count: number of screens.
+        seed: random seed.
+        device, dtype: of the returned tensor.
+        oversample: generation grid side / n (>= 1); 2 keeps the periodic
+            image of the crop one crop-width away.
+
+    Returns:
+        [count, n, n] tensor.
+    """
+    n = _require_int("n", n, 1)
+    count = _require_int("count", count, 1)
+    seed = _require_int("seed", seed, 0)
+    pixel_scale = _require_positive("pixel_scale", pixel_scale)
+    r0 = _require_positive("r0", r0)
+    L0 = _require_positive("L0", L0)
+    if _require_positive("oversample", oversample) < 1:
+        raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+    size = _fft_size(math.ceil(oversample * n))
+    generator = torch.Generator().manual_seed(seed)
+    screens = _von_karman_rect_screens(count, size, size, pixel_scale, r0, L0, generator)
+    return screens[:, :n, :n].to(device=device, dtype=dtype).contiguous()
+
+
+class FrozenFlowAtmosphere:
+    r"""Multi-layer Taylor frozen-flow Von Karman turbulence.
+
+    Each layer l is a long, static Von Karman screen translated by the wind
+    (Taylor's hypothesis).  The pupil phase at frame k is
+
+    .. math::
+        \phi_k(\mathbf x) = \Big(\frac{r_0(k)}{r_{0,s}}\Big)^{-5/6}
+            \sum_l \sqrt{c_l}\; S_l\big(\mathbf x - \mathbf p_l(k)\big),\qquad
+        \mathbf p_l(k) = \mathbf v_l\, \Delta t \sum_{j<k} s(j)
+
+    with :math:`c_l` the Cn2 fractions, :math:`S_l` screens drawn at
+    :math:`r_{0,s}` = the initial ``r0``, :math:`\mathbf v_l = v_l(\cos\theta_l,
+    \sin\theta_l)` (``directions_deg`` measured from +x towards +y; the
+    pattern moves along +v), and s(j) the wind scale of frame j.  The
+    position is the running integral of the velocity, so a change of wind
+    never makes the pattern jump.  Sub-pixel positions are read with
+    bilinear interpolation.
+
+    Screen generation (Lane et al. 1992, "Simulation of a Kolmogorov phase
+    screen", Waves Random Media 2, 209; subharmonics as used by Johansson &
+    Gavel 1994, Proc. SPIE 2200, 372): all layers come from one call of the
+    rectangular FFT + subharmonic generator on a periodic grid whose side
+    along each axis is ``fft_size(max(oversample * n_pix, E + (oversample - 1)
+    * n_pix))``, where ``E = n_pix + ceil(travel) + 3`` is the extent the
+    pupil sweeps on that axis over ``steps`` frames (largest over the layers,
+    including any ``wind_scale`` of the schedule).  Each layer keeps only its
+    own E_y x E_x crop, in ``dtype`` on ``device``: the window never leaves
+    the crop, so it never wraps; and the crop's periodic image stays at least
+    (oversample - 1) * n_pix pixels away from the path, as for
+    :func:`von_karman_screens`.  At 40 m (800 px of 5 cm), 5000 frames of
+    2 ms and 15 m/s a stored layer is 803 x 3803 pixels.
+
+    Non-stationary schedule (``schedule=None`` for stationary turbulence):
+    a dict with keys
+
+    * ``at_step`` (int >= 0, required): first frame of the change;
+    * ``r0`` (float or None = unchanged): the new Fried parameter;
+    * ``wind_scale`` (float >= 0 or None = 1): multiplier on all speeds;
+    * ``ramp_steps`` (int >= 0, default 0): 0 is a step change at ``at_step``;
+      otherwise r0 and the wind scale move linearly from their initial to
+      their new values between frames ``at_step`` and ``at_step + ramp_steps``.
+
+    i.e. with :math:`a = \mathrm{clip}((k - k_0)/n_r, 0, 1)` (a = [k >= k_0]
+    for n_r = 0): :math:`r_0(k) = r_0 + a (r_0' - r_0)`,
+    :math:`s(k) = 1 + a (s' - 1)`.
+
+    .. note::
+        * Only ``steps`` frames exist; :meth:`step` raises ``RuntimeError``
+          after that (call :meth:`reset` to replay them).
+        * Scales above about 3^3 = 27 times the generation grid are missing
+          (last subharmonic level), and the subharmonic quadrature is coarse:
+          the low-order (tip/tilt) power is slightly biased, by a few per
+          cent for an 8 m pupil with L0 = 25 m.
+        * The pixel grid cuts the PSD at Nyquist (1 / (2 pixel_scale)) and
+          bilinear interpolation low-passes frames read at fractional
+          positions, so the structure function at 1-2 pixels is low by up to
+          ~15 % and fluctuates with the sub-pixel phase of the motion.
+        * Changing r0 rescales the whole screen (exact, since L0 is fixed);
+          the layers' pattern itself is not redrawn.
+        * Generation runs on the CPU in float64 (transients of about
+          8 x N_y x N_x bytes per layer, rounded up to an even count of
+          layers: ~0.3 GB for 3 layers at 40 m / 5000 frames), then the
+          crops are moved to ``device``.
+
+    Args:
+        n_pix: pupil pixels per side.
+        pixel_scale: pixel size (m).
+        r0: initial Fried parameter (m) at 1.654 um.
+        L0: outer scale (m).
+        speeds: wind speed per layer (m/s, >= 0).
+        directions_deg: wind direction per layer (degrees).
+        fractions: Cn2 fraction per layer (>= 0, summing to 1 within 1e-6).
+        dt: frame period (s).
+        steps: number of frames the atmosphere must be able to produce.
+        seed: random seed of the screens.
+        device, dtype: of the layers and of the frames (real floating dtype).
+        schedule: None or the dict described above.
+        oversample: minimum generation grid side / n_pix (>= 1).
+    """
+
+    _SCHEDULE_KEYS = ("at_step", "r0", "wind_scale", "ramp_steps")
+
+    def __init__(self, n_pix: int, pixel_scale: float, r0: float, L0: float, speeds, directions_deg,
+                 fractions, dt: float, steps: int, seed: int, device="cpu", dtype: torch.dtype = torch.float64,
+                 schedule: dict | None = None, oversample: float = 2):
+        self.n_pix = _require_int("n_pix", n_pix, 1)
+        self.pixel_scale = _require_positive("pixel_scale", pixel_scale)
+        self._r0 = _require_positive("r0", r0)
+        self.L0 = _require_positive("L0", L0)
+        self.dt = _require_positive("dt", dt)
+        self.steps = _require_int("steps", steps, 1)
+        self.seed = _require_int("seed", seed, 0)
+        if _require_positive("oversample", oversample) < 1:
+            raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a real floating torch dtype, got {dtype!r}")
+        self.device = torch.device(device)
+        self.dtype = dtype
+
+        self.speeds = tuple(float(v) for v in speeds)
+        self.directions_deg = tuple(float(d) for d in directions_deg)
+        self.fractions = tuple(float(c) for c in fractions)
+        n_layers = len(self.speeds)
+        if n_layers == 0:
+            raise ValueError("speeds must list at least one layer")
+        if len(self.directions_deg) != n_layers:
+            raise ValueError(f"directions_deg has {len(self.directions_deg)} entries, speeds has {n_layers}")
+        if len(self.fractions) != n_layers:
+            raise ValueError(f"fractions has {len(self.fractions)} entries, speeds has {n_layers}")
+        if any(not math.isfinite(v) or v < 0 for v in self.speeds):
+            raise ValueError(f"speeds must be finite and >= 0, got {self.speeds}")
+        if any(not math.isfinite(d) for d in self.directions_deg):
+            raise ValueError(f"directions_deg must be finite, got {self.directions_deg}")
+        if any(not math.isfinite(c) or c < 0 for c in self.fractions):
+            raise ValueError(f"fractions must be >= 0, got {self.fractions}")
+        if abs(sum(self.fractions) - 1.0) > 1e-6:
+            raise ValueError(f"fractions must sum to 1 within 1e-6, got sum {sum(self.fractions)!r}")
+        self.schedule = self._check_schedule(schedule)
+
+        # Cumulative wind scale: wind_path[k] = sum_{j<k} s(j) frames of travel.
+        winds = self._wind_scale(np.arange(self.steps))
+        wind_path = np.concatenate([[0.0], np.cumsum(winds[:-1])])
+        theta = np.deg2rad(np.asarray(self.directions_deg))
+        step_px = np.asarray(self.speeds) * self.dt / self.pixel_scale
+        vel_px = np.stack([step_px * np.sin(theta), step_px * np.cos(theta)], axis=1)  # [layer, (y, x)]
+        disp = vel_px[:, :, None] * wind_path[None, None, :]  # [layer, 2, steps]
+        travel = np.abs(disp[:, :, -1])
+        # The window origin starts 1 px in from the edge it moves away from.
+        start = 1.0 + np.where(vel_px > 0, travel, 0.0)
+        self._origin = start[:, :, None] - disp  # window origin (row, col) in layer pixels
+
+        extent = self.n_pix + np.ceil(travel).astype(int) + _PATH_MARGIN  # [layer, 2]
+        grid = [_fft_size(max(math.ceil(oversample * self.n_pix),
+                              int(extent[:, a].max()) + math.ceil((oversample - 1) * self.n_pix)))
+                for a in (0, 1)]
+        generator = torch.Generator().manual_seed(self.seed)
+        screens = _von_karman_rect_screens(n_layers, grid[0], grid[1], self.pixel_scale, self._r0, self.L0,
+                                           generator)
+        self._layers = [screens[l, :extent[l, 0], :extent[l, 1]].to(device=self.device, dtype=dtype).contiguous()
+                        for l in range(n_layers)]
+        self._weights = [math.sqrt(c) for c in self.fractions]
+        self._k = 0
+
+    def _check_schedule(self, schedule):
+        if schedule is None:
+            return None
+        if not isinstance(schedule, dict):
+            raise ValueError(f"schedule must be None or a dict, got {type(schedule).__name__}")
+        unknown = set(schedule) - set(self._SCHEDULE_KEYS)
+        if unknown:
+            raise ValueError(f"schedule has unknown keys {sorted(unknown)}; allowed: {self._SCHEDULE_KEYS}")
+        if "at_step" not in schedule:
+            raise ValueError("schedule['at_step'] is required")
+        r0_new = schedule.get("r0")
+        wind = schedule.get("wind_scale")
+        if wind is not None and (not isinstance(wind, Real) or not math.isfinite(wind) or wind < 0):
+            raise ValueError(f"schedule['wind_scale'] must be >= 0 or None, got {wind!r}")
+        return {
+            "at_step": _require_int("schedule['at_step']", schedule["at_step"], 0),
+            "r0": self._r0 if r0_new is None else _require_positive("schedule['r0']", r0_new),
+            "wind_scale": 1.0 if wind is None else float(wind),
+            "ramp_steps": _require_int("schedule['ramp_steps']", schedule.get("ramp_steps", 0), 0),
+        }
+
+    def _ramp(self, k):
+        """Progress a(k) in [0, 1] of the scheduled change; k: array of frames."""
+        k = np.asarray(k, dtype=np.float64)
+        s = self.schedule
+        if s is None:
+            return np.zeros_like(k)
+        if s["ramp_steps"] == 0:
+            return (k >= s["at_step"]).astype(np.float64)
+        return np.clip((k - s["at_step"]) / s["ramp_steps"], 0.0, 1.0)
+
+    def _wind_scale(self, k):
+        target = 1.0 if self.schedule is None else self.schedule["wind_scale"]
+        return 1.0 + self._ramp(k) * (target - 1.0)
+
+    def _r0_at(self, k):
+        target = self._r0 if self.schedule is None else self.schedule["r0"]
+        return self._r0 + self._ramp(k) * (target - self._r0)
+
+    @property
+    def r0(self) -> float:
+        """Initial Fried parameter (m), the one the layer screens were drawn at."""
+        return self._r0
+
+    @property
+    def k(self) -> int:
+        """Number of frames produced since construction or the last :meth:`reset`."""
+        return self._k
+
+    @property
+    def layer_shapes(self) -> list[tuple[int, int]]:
+        """(rows, cols) of each stored layer screen."""
+        return [tuple(layer.shape) for layer in self._layers]
+
+    def params(self, k: int) -> dict:
+        """Turbulence parameters at frame k: ``dict(r0=r0(k), wind_scale=s(k))``."""
+        k = _require_int("k", k, 0)
+        return {"r0": float(self._r0_at(k)), "wind_scale": float(self._wind_scale(k))}
+
+    def reset(self) -> None:
+        """Return to frame 0 (the screens are kept, so frames replay exactly)."""
+        self._k = 0
+
+    def step(self) -> torch.Tensor:
+        r"""Phase of the current frame, then advance by one frame.
+
+        .. math::
+            \phi_k = (r_0(k)/r_{0,s})^{-5/6} \sum_l \sqrt{c_l}\,
+                \mathrm{bilinear}(S_l, \mathbf o_l(k))
+
+        where :math:`\mathbf o_l(k)` is the window origin on layer l.
+
+        Returns:
+            phi_k [n_pix, n_pix] (rad) on ``device`` in ``dtype``.
+        """
+        k = self._k
+        if k >= self.steps:
+            raise RuntimeError(f"FrozenFlowAtmosphere was built for {self.steps} frames; call reset() "
+                               "or construct it with a larger steps")
+        n = self.n_pix
+        gain = (float(self._r0_at(k)) / self._r0) ** (-5.0 / 6.0)
+        phi = torch.zeros(n, n, device=self.device, dtype=self.dtype)
+        for layer, weight, origin in zip(self._layers, self._weights, self._origin):
+            oy, ox = float(origin[0, k]), float(origin[1, k])
+            iy, ix = math.floor(oy), math.floor(ox)
+            ty, tx = oy - iy, ox - ix
+            top = layer[iy:iy + n, ix:ix + n] * (1.0 - tx) + layer[iy:iy + n, ix + 1:ix + n + 1] * tx
+            bottom = layer[iy + 1:iy + n + 1, ix:ix + n] * (1.0 - tx) + layer[iy + 1:iy + n + 1, ix + 1:ix + n + 1] * tx
+            phi += (weight * gain) * (top * (1.0 - ty) + bottom * ty)
+        self._k = k + 1
+        return phi

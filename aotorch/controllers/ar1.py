@@ -1,0 +1,88 @@
+"""The AR1 turbulence model shared by KF, ETKF and LETKF, its Von Karman sampler, and pseudo-open-loop slopes.
+
+State x_k = [phi_k; phi_{k-1}] on the valid actuators (n = 2 n_act), dynamics
+    x_{k+1} = A1 x_k + v_k,   A1 = [[a I, 0], [I, 0]],   Cov v = blockdiag((1 - a^2) Sigma_phi, 0),
+observation (pseudo-open-loop slopes of the two-frame-delay loop)
+    y_pol_k = y_k + M_int u_{k-2} = [0 D] x_k + w_k,   w_k ~ N(0, sigma_w^2 I).
+Sigma_phi is the covariance of the sampler below, which equals the Von Karman covariance between actuator
+positions (total r0) whenever its circulant embedding is positive (the default torus makes it so); every law
+uses this same Sigma_phi so that a loss against the KF measures the ensemble approximation alone.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from ..atmosphere import von_karman_covariance
+from ..config import number, require
+from ..geometry import Geometry
+
+
+def torus_size(n_side: int, pitch: float, L0: float) -> int:
+    """Smallest power of two >= max(2 n_side, 2.5 L0 / pitch): exact minimum-image distances between all
+    actuator pairs, and room for the Von Karman correlation so that the circulant embedding stays positive."""
+    need = max(2 * n_side, math.ceil(2.5 * L0 / pitch))
+    return 1 << (need - 1).bit_length()
+
+
+class VonKarmanSampler:
+    """Draws phi ~ N(0, Sigma_phi) on the valid actuators by circulant embedding (Dietrich & Newsam 1997).
+
+    On a T x T torus of pitch d the covariance c(r) = B_VK(|r|_min-image) is circulant with eigenvalues
+    lambda = FFT2(c) (real); e = FFT2(sqrt(lambda / T^2) (xi_1 + i xi_2)), xi iid N(0, 1), has real and imaginary
+    parts that are two independent samples of covariance circ(c). Negative lambda (a too small torus) are clipped
+    to 0 and :attr:`covariance` is then the clipped embedding's covariance, computed exactly, never B_VK silently.
+
+    Cost per draw of m members: ceil(m/2) complex FFTs of T x T, about 2.5 m T^2 log2(T^2) flop
+    (40 m, T = 256, m = 197: 0.4 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a dense Cholesky factor.
+
+    Args:
+        geometry: actuator grid; r0, L0 in m (r0 at the science wavelength); device, dtype of the samples.
+    """
+
+    def __init__(self, geometry: Geometry, r0: float, L0: float, device, dtype):
+        n_side = geometry.n_subaps + 1
+        self.T = torus_size(n_side, geometry.pitch, L0)
+        i = np.arange(self.T)
+        i = np.minimum(i, self.T - i)
+        dist = geometry.pitch * np.hypot(i[:, None], i[None, :])
+        c = von_karman_covariance(dist, r0, L0)
+        lam = np.fft.fft2(c).real
+        self.clipped_fraction = float(-lam[lam < 0].sum() / np.abs(lam).sum())
+        lam = np.clip(lam, 0.0, None)
+        c_emb = np.fft.ifft2(lam).real                             # covariance of the embedding (== c if lam >= 0)
+        rc = geometry.actuator_rc
+        dr = (rc[:, None, 0] - rc[None, :, 0]) % self.T
+        dc = (rc[:, None, 1] - rc[None, :, 1]) % self.T
+        self.r0, self.L0 = float(r0), float(L0)
+        self.covariance = torch.as_tensor(c_emb[dr, dc], device=device, dtype=dtype)      # [n_act, n_act]
+        self._sqrt_lam = torch.as_tensor(np.sqrt(lam / self.T ** 2), device=device,
+                                         dtype=torch.float64 if dtype == torch.float64 else torch.float32)
+        self._flat = torch.as_tensor(rc[:, 0] * self.T + rc[:, 1], device=device)
+        self.device, self.dtype = torch.device(device), dtype
+
+    def sample(self, m: int, generator: torch.Generator) -> torch.Tensor:
+        """m independent draws of N(0, covariance) -> [n_act, m]."""
+        h = (m + 1) // 2
+        xi = torch.randn(2, h, self.T, self.T, generator=generator, device=self.device, dtype=self._sqrt_lam.dtype)
+        e = torch.fft.fft2(self._sqrt_lam * torch.complex(xi[0], xi[1]))
+        fields = torch.cat([e.real, e.imag], dim=0).reshape(2 * h, -1)[:m]
+        return fields[:, self._flat].T.to(self.dtype).contiguous()
+
+
+def parse_ar1(cfg: Mapping[str, Any]) -> float:
+    """controller.ar1: the AR1 coefficient a, in (0, 1)."""
+    return number(cfg, "ar1", "controller", lo=0, hi=1, lo_open=True, hi_open=True)
+
+
+def scaled_model(a: float, r0_model: float, params: Mapping[str, float]) -> tuple[float, float]:
+    """Model update for new turbulence parameters: Sigma_phi scales as (r0 / r0_model)^(-5/3) and the AR1
+    decorrelation follows the wind, a -> a^wind_scale (a = exp(-v dt / l) for frozen flow). Returns
+    (a_new, sigma_scale)."""
+    scale = (params["r0"] / r0_model) ** (-5.0 / 3.0)
+    a_new = a ** max(params["wind_scale"], 1e-6)
+    require(0.0 < a_new < 1.0, "controller.ar1", f"the wind change gives a = {a_new}, outside (0, 1)")
+    return a_new, scale

@@ -1,0 +1,151 @@
+"""The stationary Kalman filter (KF): the optimal reference for the AR1 model of :mod:`.ar1`."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+
+import torch
+
+from ..config import choice, number, reject_unknown
+from ..linalg import RiccatiError, solve_filter_dare
+from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
+from .base import CommandHistory, Controller
+
+CACHE_VERSION = 1
+
+
+def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, tol: float, max_iter: int):
+    """P, the stationary prior covariance of phi_k given the slopes of phi_0 .. phi_{k-1}:
+
+        P = a^2 (P - P D^T (D P D^T + R)^{-1} D P) + Q,   Q = (1 - a^2) Sigma_phi [n_act, n_act],  R = r_var I.
+
+    The augmented DARE of x = [phi_k; phi_{k-1}] (A1, C = [0 D]) has the solution
+    Sigma = [[a^2 P + Q, a P], [a P, P]] (the second block of x is the delayed copy the slopes see), so this
+    n_act-sized equation replaces the 2 n_act one exactly. Returns (P, iterations).
+    """
+    if r_var <= 0.0:
+        raise RiccatiError("kf: the innovation covariance D P D^T + R is singular: wfs.noise_variance + "
+                           "controller.model_noise must be > 0")
+    n, p = D.shape[1], D.shape[0]
+    eye = torch.eye(n, device=D.device, dtype=torch.float64)
+    R = r_var * torch.eye(p, device=D.device, dtype=torch.float64)
+    return solve_filter_dare(a * eye, D.double(), Q.double(), R, tol=tol, max_iter=max_iter)
+
+
+def augmented_gain(P: torch.Tensor, a: float, D: torch.Tensor, r_var: float) -> torch.Tensor:
+    """H = Sigma C^T (C Sigma C^T + R)^{-1} = [a K; K], K = P D^T (D P D^T + R)^{-1}   [2 n_act, p]."""
+    S = D @ P @ D.T + r_var * torch.eye(D.shape[0], device=D.device, dtype=D.dtype)
+    K = torch.linalg.solve(S, D @ P).T                     # S symmetric: (S^{-1} D P)^T = P D^T S^{-1}
+    return torch.cat([a * K, K], dim=0)
+
+
+class KalmanFilter(Controller):
+    """Prediction form of the paper's eq. (1) with the stationary gain H of the discrete algebraic Riccati
+    equation:
+
+        x_{k+1|k} = A1 x_{k|k-1} + A1 H (y_pol_k - [0 D] x_{k|k-1}),   u_k = F phi_{k+1|k},
+
+    F = M_a^{-1} the interpolating DM fit (DeformableMirror.fit_matrix). Per step only matrix-vector work.
+    The gain is cached on disk (``sim.cache_dir``) under a hash of everything it depends on.
+
+    Config: ``ar1`` (a), ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),
+    ``mode`` (``stale``: keep the initial gain when the turbulence changes; ``retune``: re-solve the Riccati
+    equation for the new r0 / wind), ``tol``, ``max_iter`` of the doubling solver.
+    """
+
+    name = "kf"
+
+    def __init__(self, system, cfg, *, seed=0, cache_dir=None):
+        super().__init__(system, cfg)
+        reject_unknown(cfg, "controller", ["name", "ar1", "model_noise", "mode", "tol", "max_iter"])
+        self.a0 = self.a = parse_ar1(cfg)
+        self.model_noise = number(cfg, "model_noise", "controller", lo=0)
+        self.mode = choice(cfg, "mode", "controller", ("stale", "retune"))
+        self.tol = number(cfg, "tol", "controller", lo=0, lo_open=True)
+        self.max_iter = number(cfg, "max_iter", "controller", int, lo=1)
+        self.cache_dir = cache_dir
+        atm = system.config.atmosphere
+        self.r0_model = atm.r0
+        self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, "cpu", torch.float64)
+        self.D = system.fried.dense()
+        self.m_int = system.interaction_matrix
+        self.fit = system.fit_matrix
+        self.r_var = system.noise_variance + self.model_noise
+        self.retunes, self.retune_s = 0, 0.0
+        self._set_gain(self.a, 1.0)
+        self.riccati_s0, self.cache_hit0 = self.riccati_s, self.cache_hit
+        self.history = CommandHistory(self.zeros_command())
+        self.reset()
+
+    def _cache_key(self, a: float, scale: float) -> str:
+        g = self.system.geometry
+        blob = json.dumps({"v": CACHE_VERSION, "D": g.diameter, "ns": g.n_subaps, "thr": g.threshold,
+                           "r0": self.r0_model, "L0": self.sampler.L0, "T": self.sampler.T, "a": a,
+                           "scale": scale, "r": self.r_var, "tol": self.tol}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+    def _solve(self, a: float, scale: float) -> tuple[torch.Tensor, float, int, bool]:
+        """P for (a, Sigma_phi scale), from the cache when possible. Returns (P, solve_s, iterations, hit)."""
+        path = None
+        if self.cache_dir:
+            path = os.path.join(self.cache_dir, f"kf-{self._cache_key(a, scale)}.pt")
+            if os.path.exists(path):
+                blob = torch.load(path, map_location="cpu")
+                return blob["P"], blob["riccati_s"], blob["iterations"], True
+        D = self.D.to("cpu", torch.float64)
+        Q = (1 - a ** 2) * scale * self.sampler.covariance
+        t0 = time.perf_counter()
+        P, iterations = reduced_riccati(a, D, Q, self.r_var, self.tol, self.max_iter)
+        solve_s = time.perf_counter() - t0
+        if path:
+            os.makedirs(self.cache_dir, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=self.cache_dir, suffix=".tmp")
+            os.close(fd)
+            torch.save({"P": P, "riccati_s": solve_s, "iterations": iterations}, tmp)
+            os.replace(tmp, path)
+        return P, solve_s, iterations, False
+
+    def _set_gain(self, a: float, scale: float) -> None:
+        P, self.riccati_s, self.riccati_iterations, self.cache_hit = self._solve(a, scale)
+        dev, dt = self.system.device, self.system.dtype
+        self.P = P.to(dev, dt)
+        H = augmented_gain(P, a, self.D.to("cpu", torch.float64), self.r_var)
+        n = self.n_act
+        # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
+        self.A1H = torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt)
+        self.a = a
+
+    def reset(self) -> None:
+        self.x = torch.zeros(2 * self.n_act, device=self.system.device, dtype=self.system.dtype)
+        self.history.reset()
+        self.innovation_rms = torch.zeros((), device=self.system.device, dtype=self.system.dtype)
+
+    def step(self, y: torch.Tensor) -> torch.Tensor:
+        n = self.n_act
+        y_pol = y + self.m_int @ self.history.u2
+        innovation = y_pol - self.D @ self.x[n:]
+        self.innovation_rms = innovation.square().mean().sqrt()
+        x_pred = torch.cat([self.a * self.x[:n], self.x[:n]]) + self.A1H @ innovation
+        self.x = x_pred
+        u = self.fit @ x_pred[:n]
+        self.history.push(u)
+        return u
+
+    def turbulence_changed(self, params) -> None:
+        if self.mode == "retune":
+            t0 = time.perf_counter()
+            self._set_gain(*scaled_model(self.a0, self.r0_model, params))
+            self.retunes += 1
+            self.retune_s += time.perf_counter() - t0
+
+    def scalars(self) -> dict:
+        return {"innovation_rms": self.innovation_rms}
+
+    def summary(self) -> dict:
+        return {"ar1": self.a0, "riccati_s": self.riccati_s0, "riccati_cache_hit": self.cache_hit0,
+                "riccati_iterations": self.riccati_iterations, "model_noise": self.model_noise,
+                "kf_mode": self.mode, "retunes": self.retunes, "retune_s": self.retune_s,
+                "sampler_clipped_fraction": self.sampler.clipped_fraction}

@@ -1,0 +1,95 @@
+"""The closed loop: owns time, the two-frame delay line and the WFS noise."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+from tqdm.auto import tqdm
+
+from .controllers.base import Controller
+from .metrics import residual_variance
+from .system import System
+
+
+class DivergenceError(RuntimeError):
+    """The loop produced a non-finite residual (a control law diverged)."""
+
+
+@dataclass
+class LoopResult:
+    """Per-frame results on the CPU: sigma2 [steps] residual variance, open_loop [steps] turbulent variance
+    (both piston removed, rad^2), and timing (wall_s total, ms_per_step median over the log windows)."""
+
+    sigma2: torch.Tensor
+    open_loop: torch.Tensor
+    wall_s: float
+    ms_per_step: float
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 0, log_interval: int = 100,
+             image_interval: int = 0, logger=None, progress: bool = False) -> LoopResult:
+    """Run ``steps`` frames of the closed loop at the AO frame rate.
+
+    Timing convention (frame k, phi_k = atmosphere.step()):
+        residual_k = phi_k - N u_{k-1}                      (u_{k-1} applied during frame k)
+        y_k        = S(residual_{k-1}) + w_k,  w_k ~ N(0, noise_variance I)
+                   = S(phi_{k-1}) - M_int u_{k-2} + w_k
+        u_k        = controller.step(y_k)                   (applied during frame k+1)
+        sigma2_k   = piston-removed variance of residual_k over the pupil.
+    Results stay on the device and are copied to the host (and the logger) every ``log_interval`` frames,
+    where a non-finite residual raises DivergenceError naming the first bad frame.
+    """
+    device, dtype = system.device, system.dtype
+    atm, pupil = system.atmosphere, system.pupil
+    atm.reset()
+    controller.reset()
+    gen = torch.Generator(device=device)
+    gen.manual_seed(seed + 1_000_003)
+    noise_std = math.sqrt(system.noise_variance)
+    p = system.geometry.n_slopes
+    sigma2 = torch.empty(steps, device=device, dtype=dtype)
+    open_loop = torch.empty(steps, device=device, dtype=dtype)
+    s_prev = torch.zeros(p, device=device, dtype=dtype)
+    u_prev = controller.zeros_command()
+    params = system.turbulence_params(0)
+    window_ms = []
+    _sync(device)
+    t_start = t_window = time.perf_counter()
+    k_window = 0
+    for k in tqdm(range(steps), disable=not progress, desc=controller.name, unit="frame", mininterval=1.0):
+        params_k = system.turbulence_params(k)
+        if params_k != params:
+            controller.turbulence_changed(params_k)
+            params = params_k
+        phi = atm.step()
+        residual = phi - system.dm.surface(u_prev)
+        sigma2[k] = residual_variance(residual, pupil)
+        open_loop[k] = residual_variance(phi, pupil)
+        y = s_prev + noise_std * torch.randn(p, generator=gen, device=device, dtype=dtype)
+        s_prev = system.wfs.slopes(residual)
+        u_prev = controller.step(y)
+        if image_interval and logger is not None and k % image_interval == 0:
+            logger.image(k, residual, pupil)
+        if (k + 1) % log_interval == 0 or k == steps - 1:
+            _sync(device)
+            now = time.perf_counter()
+            window_ms.append(1e3 * (now - t_window) / (k + 1 - k_window))
+            chunk = sigma2[k_window:k + 1].cpu()
+            bad = (~torch.isfinite(chunk)).nonzero()
+            if len(bad):
+                raise DivergenceError(f"controller {controller.name!r} diverged: non-finite residual at frame "
+                                      f"{k_window + int(bad[0])}")
+            if logger is not None:
+                logger.frames(k_window, chunk, window_ms[-1], controller.scalars())
+            t_window, k_window = time.perf_counter(), k + 1
+    _sync(device)
+    wall = time.perf_counter() - t_start
+    return LoopResult(sigma2=sigma2.cpu(), open_loop=open_loop.cpu(), wall_s=wall,
+                      ms_per_step=float(torch.tensor(window_ms).median()) if window_ms else float("nan"))

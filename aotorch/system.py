@@ -1,0 +1,66 @@
+"""The simulated SCAO system: geometry, atmosphere, WFS, DM and noise, as tensors on one device."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import torch
+
+from .atmosphere import FrozenFlowAtmosphere
+from .config import RunConfig
+from .dm import DeformableMirror
+from .geometry import Geometry, build_geometry
+from .wfs import FriedModel, ShackHartmann
+
+
+@dataclass
+class System:
+    """Everything a control law may know about the plant (never the turbulence itself).
+
+    Attributes: geometry, atmosphere, wfs (geometric SH), fried (model matrix D), dm, noise_variance
+    (rad^2 per slope), device, dtype, and the run config (``config``).
+    """
+
+    config: RunConfig
+    geometry: Geometry
+    atmosphere: FrozenFlowAtmosphere
+    wfs: ShackHartmann
+    fried: FriedModel
+    dm: DeformableMirror
+    noise_variance: float
+    device: torch.device
+    dtype: torch.dtype
+
+    @cached_property
+    def pupil(self) -> torch.Tensor:
+        return torch.as_tensor(self.geometry.pupil, device=self.device)
+
+    @cached_property
+    def interaction_matrix(self) -> torch.Tensor:
+        """M_int = S N [p, n_act], the true slopes of each actuator poke."""
+        return self.dm.interaction_matrix(self.wfs)
+
+    @cached_property
+    def fit_matrix(self) -> torch.Tensor:
+        """F [n_act, n_act]: phase at the actuators -> commands (see DeformableMirror.fit_matrix)."""
+        return self.dm.fit_matrix()
+
+    def turbulence_params(self, k: int) -> dict:
+        """The turbulence parameters (r0, wind_scale) in force at frame k, as an ideal profiler would report."""
+        return self.atmosphere.params(k)
+
+
+def build_system(cfg: RunConfig, steps: int | None = None) -> System:
+    """Build the plant described by a validated config on ``cfg.sim.device``."""
+    device, dtype = cfg.sim.torch_device(), cfg.sim.torch_dtype
+    t, a = cfg.telescope, cfg.atmosphere
+    geometry = build_geometry(t.diameter, t.n_subaps, t.pixels_per_subap, t.transmission_threshold)
+    atmosphere = FrozenFlowAtmosphere(
+        n_pix=geometry.n_pix, pixel_scale=geometry.pixel_scale, r0=a.r0, L0=a.L0, speeds=a.speeds,
+        directions_deg=a.directions, fractions=a.fractions, dt=a.dt,
+        steps=max(cfg.sim.steps if steps is None else steps, 1), seed=cfg.sim.seed, device=device, dtype=dtype,
+        schedule=None if a.change is None else a.change.as_schedule())
+    return System(config=cfg, geometry=geometry, atmosphere=atmosphere,
+                  wfs=ShackHartmann(geometry, device, dtype, cfg.sim.wfs_model), fried=FriedModel(geometry, device, dtype),
+                  dm=DeformableMirror(geometry, cfg.sim.dm_coupling, device, dtype),
+                  noise_variance=cfg.sim.noise_variance, device=device, dtype=dtype)

@@ -1,0 +1,122 @@
+"""Geometric Shack-Hartmann slopes from the fine phase, and the Fried model matrix D.
+
+Slope vectors are ordered ``[s_x of every valid subaperture, s_y of every valid subaperture]`` (p entries),
+each the phase difference across the subaperture in rad (not a gradient: tilt a*x gives a*d).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .geometry import Geometry
+
+
+WFS_MODELS = ("fried", "gradient")
+
+
+def corner_phase(phase: torch.Tensor, geometry: Geometry) -> torch.Tensor:
+    """Phase at every subaperture corner, phase [..., n_pix, n_pix] -> [..., n_subaps+1, n_subaps+1].
+
+    Corners lie on pixel boundaries: the value is the mean of the four pixels sharing the corner, i.e. bilinear
+    interpolation of the pixel-centred phase; at the grid border the missing pixels are linearly extrapolated
+    (phi_{-1} = 2 phi_0 - phi_1), which keeps tilts exact.
+    """
+    q, ns = geometry.pixels_per_subap, geometry.n_subaps
+    padded = _extrapolate_border(_extrapolate_border(phase, -1), -2)
+    idx = torch.arange(ns + 1, device=phase.device) * q           # padded index of the pixel before the corner
+    rows = padded[..., idx, :] + padded[..., idx + 1, :]
+    return 0.25 * (rows[..., idx] + rows[..., idx + 1])
+
+
+def _extrapolate_border(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Pad one linearly extrapolated sample at both ends of ``dim``."""
+    first = 2 * x.narrow(dim, 0, 1) - x.narrow(dim, 1, 1)
+    last = 2 * x.narrow(dim, -1, 1) - x.narrow(dim, -2, 1)
+    return torch.cat([first, x, last], dim=dim)
+
+
+class ShackHartmann:
+    """Geometric (noise-free) Shack-Hartmann on the fine phase grid, two measurement models:
+
+    - ``fried`` (default, the paper's emulation "a matrix D which calculates difference of the phase at the edges
+      of the subapertures"): the fine phase at the four corners a, b, c, e of each subaperture (see
+      :func:`corner_phase`) and s_x = ((b + e) - (a + c)) / 2, s_y = ((c + e) - (a + b)) / 2, i.e. the Fried
+      model D applied to the true phase at the actuator positions: the zonal state-space model is exact.
+    - ``gradient``: the mean phase difference between neighbouring illuminated pixels of the subaperture times
+      the pixels across it, s_x = q * sum_pairs (phi[i, j+1] - phi[i, j]) / #pairs (likewise s_y), i.e. the
+      average wavefront gradient over the illuminated area; it aliases high spatial frequencies that the zonal
+      model does not represent (about 0.3 rad^2 per slope of model error at 8 m).
+
+    Both give the exact difference a*d across a subaperture for a tilt a*x and zero for a piston.
+
+    Args:
+        geometry: the system geometry; model: ``fried`` | ``gradient``; device, dtype: where the weights live.
+    """
+
+    def __init__(self, geometry: Geometry, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64,
+                 model: str = "fried"):
+        if model not in WFS_MODELS:
+            raise ValueError(f"wfs.model must be one of {', '.join(WFS_MODELS)}, got {model!r}")
+        self.geometry, self.model = geometry, model
+        self._fried = FriedModel(geometry, device, dtype)
+        ns, q = geometry.n_subaps, geometry.pixels_per_subap
+        pup = torch.as_tensor(geometry.pupil, dtype=dtype, device=device).reshape(ns, q, ns, q)
+        pair_x = pup[..., 1:] * pup[..., :-1]            # [ns, q, ns, q-1]
+        pair_y = pup[:, 1:] * pup[:, :-1]                # [ns, q-1, ns, q]
+        valid = torch.as_tensor(geometry.valid_subaps, device=device)
+        self._valid = valid
+        count_x = pair_x.sum(dim=(1, 3))
+        count_y = pair_y.sum(dim=(1, 3))
+        if bool(((count_x == 0) | (count_y == 0))[valid].any()):
+            raise ValueError("telescope.transmission_threshold: a valid subaperture has no illuminated pixel pair")
+        self._wx = pair_x * (q / count_x.clamp(min=1))[:, None, :, None]
+        self._wy = pair_y * (q / count_y.clamp(min=1))[:, None, :, None]
+        rc = torch.as_tensor(geometry.actuator_rc, device=device)
+        self._act_flat = rc[:, 0] * (ns + 1) + rc[:, 1]
+
+    def slopes(self, phase: torch.Tensor) -> torch.Tensor:
+        """Slopes of ``phase`` [..., n_pix, n_pix] -> [..., p] (rad across each subaperture)."""
+        if self.model == "fried":
+            corners = corner_phase(phase, self.geometry).flatten(-2)[..., self._act_flat]      # [..., n_act]
+            return self._fried.apply(corners.movedim(-1, 0)).movedim(0, -1)
+        g = self.geometry
+        ns, q = g.n_subaps, g.pixels_per_subap
+        ph = phase.reshape(*phase.shape[:-2], ns, q, ns, q)
+        sx = ((ph[..., 1:] - ph[..., :-1]) * self._wx).sum(dim=(-3, -1))
+        sy = ((ph[..., 1:, :, :] - ph[..., :-1, :, :]) * self._wy).sum(dim=(-3, -1))
+        return torch.cat([sx[..., self._valid], sy[..., self._valid]], dim=-1)
+
+
+class FriedModel:
+    """The Fried-geometry model matrix D acting on the phase at the valid actuators.
+
+    For subaperture (i, j) with corner phases a = phi(i, j), b = phi(i, j+1), c = phi(i+1, j), e = phi(i+1, j+1):
+        s_x = ((b + e) - (a + c)) / 2,   s_y = ((c + e) - (a + b)) / 2.
+    Piston and waffle ((-1)^(r+c)) give zero slopes; a tilt gives the exact difference across the subaperture.
+    Applied by gathering the four corners (no dense matrix needed at 40 m); ``dense()`` gives D [p, n_act].
+    """
+
+    def __init__(self, geometry: Geometry, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64):
+        self.geometry = geometry
+        grid = geometry.actuator_index_grid
+        rc = geometry.subap_rc
+        r, c = rc[:, 0], rc[:, 1]
+        corners = [grid[r, c], grid[r, c + 1], grid[r + 1, c], grid[r + 1, c + 1]]
+        idx = torch.as_tensor(np.stack(corners, axis=1), device=device)   # [n_valid_subaps, 4]: a, b, c, e
+        if bool((idx < 0).any()):
+            raise AssertionError("a valid subaperture lacks a Fried corner actuator")
+        self.corners = idx
+        self.device, self.dtype = torch.device(device), dtype
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.geometry.n_slopes, self.geometry.n_actuators)
+
+    def apply(self, phi: torch.Tensor) -> torch.Tensor:
+        """D phi for phi [n_act, ...] (actuators on the first axis, e.g. an ensemble [n_act, m]) -> [p, ...]."""
+        a, b, c, e = (phi[self.corners[:, k]] for k in range(4))
+        return torch.cat([0.5 * ((b + e) - (a + c)), 0.5 * ((c + e) - (a + b))], dim=0)
+
+    def dense(self) -> torch.Tensor:
+        """D as a dense [p, n_act] tensor."""
+        return self.apply(torch.eye(self.geometry.n_actuators, device=self.device, dtype=self.dtype))

@@ -1,0 +1,6 @@
+name: kf
+ar1: 0.98                  # AR1 coefficient a of the turbulence model, in (0, 1)
+model_noise: 0.0           # rad^2 added to the slope-noise variance in R (aliasing / fitting model error)
+mode: stale                # non-stationary turbulence: stale (keep the first gain) | retune (re-solve)
+tol: 1.0e-10               # relative convergence of the doubling Riccati solver
+max_iter: 60
