@@ -63,16 +63,21 @@ class TelescopeConfig:
     n_subaps: int
     pixels_per_subap: int
     transmission_threshold: float
+    domains_per_side: int | None = None
+    domain_margin: int | None = None
+    domain_min_actuators: int | None = None
 
     @classmethod
     def parse(cls, cfg: Mapping[str, Any]) -> "TelescopeConfig":
+        """The domain_* fields are the LETKF presets of this telescope, read by conf/controller/letkf.yaml."""
         p = "telescope"
         reject_unknown(cfg, p, [f.name for f in fields(cls)])
         return cls(name=str(cfg.get("name", "custom")),
                    diameter=number(cfg, "diameter", p, lo=0, lo_open=True),
                    n_subaps=number(cfg, "n_subaps", p, int, lo=2),
                    pixels_per_subap=number(cfg, "pixels_per_subap", p, int, lo=2),
-                   transmission_threshold=number(cfg, "transmission_threshold", p, lo=0, hi=1, lo_open=True))
+                   transmission_threshold=number(cfg, "transmission_threshold", p, lo=0, hi=1, lo_open=True),
+                   **{k: cfg.get(k) for k in ("domains_per_side", "domain_margin", "domain_min_actuators")})
 
 
 @dataclass(frozen=True)
@@ -116,7 +121,10 @@ class AtmosphereConfig:
         lists = {}
         for key in ("speeds", "directions", "fractions"):
             value = cfg.get(key)
-            require(value is not None and len(value) > 0, f"{p}.{key}", "must be a non-empty list")
+            field = f"{p}.{key}"
+            require(isinstance(value, (list, tuple)) and len(value) > 0, field, f"must be a non-empty list, got {value!r}")
+            require(all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value),
+                    field, f"must hold finite numbers, got {list(value)}")
             lists[key] = tuple(float(v) for v in value)
         n = len(lists["speeds"])
         for key in ("directions", "fractions"):

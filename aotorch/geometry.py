@@ -122,3 +122,124 @@ def build_geometry(diameter: float, n_subaps: int, pixels_per_subap: int = 10,
             act[dr:dr + n_subaps, dc:dc + n_subaps] |= valid
     return Geometry(float(diameter), int(n_subaps), int(pixels_per_subap), float(transmission_threshold),
                     pupil, fraction, valid, act)
+
+
+@dataclass(frozen=True)
+class Decomposition:
+    """Estimation domains (a partition of the valid actuators) and their observation regions.
+
+    Attributes:
+        domain_of_actuator: [n_act] domain index of each valid actuator (each actuator in exactly one domain).
+        actuators: per domain, the sorted valid-actuator indices.
+        subaps: per domain, the sorted valid-subaperture indices of its observation region.
+        centres: [B, 2] (row, col) centre of each domain on the actuator grid.
+    """
+
+    domain_of_actuator: np.ndarray
+    actuators: tuple
+    subaps: tuple
+    centres: np.ndarray
+
+    @property
+    def n_domains(self) -> int:
+        return len(self.actuators)
+
+    @property
+    def n_max(self) -> int:
+        """Largest local state: 2 x actuators of the largest domain."""
+        return 2 * max(len(a) for a in self.actuators)
+
+    @property
+    def p_max(self) -> int:
+        """Largest local observation vector: 2 x subapertures of the largest region."""
+        return 2 * max(len(s) for s in self.subaps)
+
+    def padded_indices(self, n_act: int, n_subaps: int, blocks: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """state_idx [B, blocks n_max/2] into a state of ``blocks`` stacked actuator vectors (x = [phi_k; phi_{k-1}]
+        for blocks = 2, phi_{k-1} alone for 1) and obs_idx [B, p_max] into the slopes [s_x; s_y], padded with the
+        sentinels blocks * n_act and 2 n_subaps (one past the end)."""
+        width = blocks * (self.n_max // 2)
+        state = np.full((self.n_domains, width), blocks * n_act, dtype=np.int64)
+        obs = np.full((self.n_domains, self.p_max), 2 * n_subaps, dtype=np.int64)
+        for b, (acts, subs) in enumerate(zip(self.actuators, self.subaps)):
+            state[b, :blocks * len(acts)] = np.concatenate([acts + j * n_act for j in range(blocks)])
+            obs[b, :2 * len(subs)] = np.concatenate([subs, subs + n_subaps])
+        return state, obs
+
+
+def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuators: int = 1) -> Decomposition:
+    """Square estimation domains on the actuator grid and their observation regions (setup only, numpy).
+
+    - The (n_subaps+1)-actuator side is cut into ``domains_per_side`` blocks of floor((n_subaps+1)/B)
+      actuators, the remainder going one each to the blocks nearest the centre (33 = 6+7+7+7+6), so the
+      partition is symmetric about the pupil centre where possible; empty blocks are dropped.
+    - A domain with fewer than ``min_actuators`` actuators is merged into the neighbouring domain it shares the
+      most actuator-grid edges with (ties: the smaller one), repeatedly, so that edge slivers of the circular
+      pupil do not become tiny, badly observed analyses.
+    - Observation region: the valid subapertures within ``margin`` subapertures (Chebyshev distance) of a
+      subaperture that has a corner in the domain.
+    """
+    if domains_per_side < 1:
+        raise ValueError(f"controller.domains_per_side must be >= 1, got {domains_per_side}")
+    if margin < 0:
+        raise ValueError(f"controller.margin must be >= 0, got {margin}")
+    na = geometry.n_subaps + 1
+    blk = np.repeat(np.arange(domains_per_side), _block_sizes(na, domains_per_side))
+    rc = geometry.actuator_rc
+    label = blk[rc[:, 0]] * domains_per_side + blk[rc[:, 1]]
+    grid = geometry.actuator_index_grid
+    # actuator-grid edges between valid actuators (4-neighbours), used for merging
+    edges = [(grid[:, :-1], grid[:, 1:]), (grid[:-1, :], grid[1:, :])]
+    edges = np.concatenate([np.stack([a[(a >= 0) & (b >= 0)], b[(a >= 0) & (b >= 0)]], 1) for a, b in edges])
+    while True:
+        ids, counts = np.unique(label, return_counts=True)
+        small = ids[counts < min_actuators]
+        if len(small) == 0 or len(ids) == 1:
+            break
+        d = small[np.argmin(counts[np.isin(ids, small)])]
+        la, lb = label[edges[:, 0]], label[edges[:, 1]]
+        other = np.concatenate([lb[la == d], la[lb == d]])
+        other = other[other != d]
+        if len(other) == 0:
+            break
+        cand, links = np.unique(other, return_counts=True)
+        size = dict(zip(ids, counts))
+        best = min(zip(cand, links), key=lambda t: (-t[1], size[t[0]]))[0]
+        label[label == d] = best
+    ids = np.unique(label)
+    domain_of_actuator = np.searchsorted(ids, label)
+    ns = geometry.n_subaps
+    sub_index = -np.ones((ns, ns), dtype=np.int64)
+    sub_index[geometry.valid_subaps] = np.arange(geometry.n_valid_subaps)
+    actuators, subaps, centres = [], [], []
+    for b in range(len(ids)):
+        acts = np.flatnonzero(domain_of_actuator == b)
+        on = np.zeros((na, na), dtype=bool)
+        on[rc[acts, 0], rc[acts, 1]] = True
+        touch = on[:-1, :-1] | on[1:, :-1] | on[:-1, 1:] | on[1:, 1:]        # subaps with a corner in the domain
+        region = _dilate(touch, margin) & geometry.valid_subaps
+        actuators.append(acts)
+        subaps.append(np.sort(sub_index[region]))
+        centres.append(rc[acts].mean(axis=0))
+    return Decomposition(domain_of_actuator, tuple(actuators), tuple(subaps), np.array(centres))
+
+
+def _block_sizes(n: int, blocks: int) -> np.ndarray:
+    base, extra = divmod(n, blocks)
+    if base == 0:
+        raise ValueError(f"controller.domains_per_side must be <= {n} actuators per side, got {blocks}")
+    sizes = np.full(blocks, base)
+    sizes[np.argsort(np.abs(np.arange(blocks) - (blocks - 1) / 2), kind="stable")[:extra]] += 1
+    return sizes
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Binary dilation by a (2 radius + 1)^2 square."""
+    out = mask.copy()
+    for _ in range(radius):
+        grown = out.copy()
+        grown[1:] |= out[:-1]; grown[:-1] |= out[1:]
+        grown2 = grown.copy()
+        grown2[:, 1:] |= grown[:, :-1]; grown2[:, :-1] |= grown[:, 1:]
+        out = grown2
+    return out

@@ -33,6 +33,10 @@ class RunLogger:
         for name, value in extra.items():
             w.add_scalar(f"controller/{name}", float(value), k_last)
 
+    def estimate(self, k: int, error_rms: torch.Tensor) -> None:
+        """RMS error (rad, piston removed) of the law's prediction of phi_k at the actuators."""
+        self.writer.add_scalar("controller/error_rms", float(error_rms), k)
+
     def image(self, k: int, residual: torch.Tensor, pupil: torch.Tensor) -> None:
         """Residual phase over the pupil, piston removed, scaled to [0, 1] (0.5 = zero phase)."""
         r = torch.where(pupil, residual - residual[pupil].mean(), torch.zeros_like(residual))

@@ -8,13 +8,10 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
-from .controllers.base import Controller
+from .controllers.base import Controller, DivergenceError
 from .metrics import residual_variance
 from .system import System
-
-
-class DivergenceError(RuntimeError):
-    """The loop produced a non-finite residual (a control law diverged)."""
+from .wfs import actuator_phase
 
 
 @dataclass
@@ -43,6 +40,8 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
                    = S(phi_{k-1}) - M_int u_{k-2} + w_k
         u_k        = controller.step(y_k)                   (applied during frame k+1)
         sigma2_k   = piston-removed variance of residual_k over the pupil.
+    At the frame before each log point the law's prediction of phi_{k+1} is compared with the true phase at
+    the actuators (piston removed) and logged next to the law's own scalars (e.g. the ensemble spread).
     Results stay on the device and are copied to the host (and the logger) every ``log_interval`` frames,
     where a non-finite residual raises DivergenceError naming the first bad frame.
     """
@@ -63,18 +62,25 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     _sync(device)
     t_start = t_window = time.perf_counter()
     k_window = 0
+    pending = None       # the law's prediction of phi_k, kept only before a logged frame
     for k in tqdm(range(steps), disable=not progress, desc=controller.name, unit="frame", mininterval=1.0):
         params_k = system.turbulence_params(k)
         if params_k != params:
             controller.turbulence_changed(params_k)
             params = params_k
         phi = atm.step()
+        if pending is not None:
+            err = actuator_phase(phi, system.geometry) - pending
+            logger.estimate(k, (err - err.mean()).square().mean().sqrt())
+            pending = None
         residual = phi - system.dm.surface(u_prev)
         sigma2[k] = residual_variance(residual, pupil)
         open_loop[k] = residual_variance(phi, pupil)
         y = s_prev + noise_std * torch.randn(p, generator=gen, device=device, dtype=dtype)
         s_prev = system.wfs.slopes(residual)
         u_prev = controller.step(y)
+        if logger is not None and (k + 2) % log_interval == 0:
+            pending = controller.prediction()
         if image_interval and logger is not None and k % image_interval == 0:
             logger.image(k, residual, pupil)
         if (k + 1) % log_interval == 0 or k == steps - 1:

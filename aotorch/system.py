@@ -7,7 +7,7 @@ from functools import cached_property
 import torch
 
 from .atmosphere import FrozenFlowAtmosphere
-from .config import RunConfig
+from .config import ConfigError, RunConfig
 from .dm import DeformableMirror
 from .geometry import Geometry, build_geometry
 from .wfs import FriedModel, ShackHartmann
@@ -52,6 +52,13 @@ class System:
 
 def build_system(cfg: RunConfig, steps: int | None = None) -> System:
     """Build the plant described by a validated config on ``cfg.sim.device``."""
+    try:
+        return _build(cfg, steps)
+    except ValueError as err:        # a component rejected a value the config layer let through
+        raise ConfigError(str(err)) from None
+
+
+def _build(cfg: RunConfig, steps: int | None) -> System:
     device, dtype = cfg.sim.torch_device(), cfg.sim.torch_dtype
     t, a = cfg.telescope, cfg.atmosphere
     geometry = build_geometry(t.diameter, t.n_subaps, t.pixels_per_subap, t.transmission_threshold)

@@ -28,6 +28,12 @@ def corner_phase(phase: torch.Tensor, geometry: Geometry) -> torch.Tensor:
     return 0.25 * (rows[..., idx] + rows[..., idx + 1])
 
 
+def actuator_phase(phase: torch.Tensor, geometry: Geometry) -> torch.Tensor:
+    """The true phase at the valid actuator positions, [..., n_pix, n_pix] -> [..., n_act] (corner values)."""
+    rc = torch.as_tensor(geometry.actuator_rc, device=phase.device)
+    return corner_phase(phase, geometry).flatten(-2)[..., rc[:, 0] * (geometry.n_subaps + 1) + rc[:, 1]]
+
+
 def _extrapolate_border(x: torch.Tensor, dim: int) -> torch.Tensor:
     """Pad one linearly extrapolated sample at both ends of ``dim``."""
     first = 2 * x.narrow(dim, 0, 1) - x.narrow(dim, 1, 1)

@@ -7,10 +7,12 @@ from ..config import require
 from ..system import System
 from .base import Controller
 from .integrator import Integrator
+from .etkf import ETKF
 from .kalman import KalmanFilter
+from .letkf import LETKF
 from .none import OpenLoop
 
-CONTROLLERS: dict[str, type[Controller]] = {c.name: c for c in (OpenLoop, Integrator, KalmanFilter)}
+CONTROLLERS: dict[str, type[Controller]] = {c.name: c for c in (OpenLoop, Integrator, KalmanFilter, ETKF, LETKF)}
 
 
 def build_controller(system: System, cfg: Mapping[str, Any], *, seed: int = 0,

@@ -38,12 +38,15 @@ class VonKarmanSampler:
 
     Cost per draw of m members: ceil(m/2) complex FFTs of T x T, about 2.5 m T^2 log2(T^2) flop
     (40 m, T = 256, m = 197: 0.4 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a dense Cholesky factor.
+    ``method="cholesky"`` draws L xi with L the Cholesky factor of :attr:`covariance` (same law, cheaper for
+    small pupils); ``auto`` picks the method with the smaller flop count (Cholesky at 8 m, FFT from 16 m up).
 
     Args:
-        geometry: actuator grid; r0, L0 in m (r0 at the science wavelength); device, dtype of the samples.
+        geometry: actuator grid; r0, L0 in m (r0 at the science wavelength); device, dtype of the samples;
+        method: ``auto`` | ``fft`` | ``cholesky``.
     """
 
-    def __init__(self, geometry: Geometry, r0: float, L0: float, device, dtype):
+    def __init__(self, geometry: Geometry, r0: float, L0: float, device, dtype, method: str = "auto"):
         n_side = geometry.n_subaps + 1
         self.T = torus_size(n_side, geometry.pitch, L0)
         i = np.arange(self.T)
@@ -63,9 +66,22 @@ class VonKarmanSampler:
                                          dtype=torch.float64 if dtype == torch.float64 else torch.float32)
         self._flat = torch.as_tensor(rc[:, 0] * self.T + rc[:, 1], device=device)
         self.device, self.dtype = torch.device(device), dtype
+        n = geometry.n_actuators
+        if method == "auto":
+            method = "cholesky" if 2 * n * n < 2.5 * self.T ** 2 * math.log2(self.T ** 2) else "fft"
+        if method not in ("fft", "cholesky"):
+            raise ValueError(f"controller.sampler must be one of auto, fft, cholesky, got {method!r}")
+        self.method = method
+        if method == "cholesky":
+            jitter = 1e-12 * float(self.covariance.diagonal().mean())
+            eye = torch.eye(n, device=device, dtype=torch.float64)
+            self._chol = torch.linalg.cholesky(self.covariance.double() + jitter * eye).to(dtype)
 
     def sample(self, m: int, generator: torch.Generator) -> torch.Tensor:
         """m independent draws of N(0, covariance) -> [n_act, m]."""
+        if self.method == "cholesky":
+            xi = torch.randn(self._chol.shape[0], m, generator=generator, device=self.device, dtype=self.dtype)
+            return self._chol @ xi
         h = (m + 1) // 2
         xi = torch.randn(2, h, self.T, self.T, generator=generator, device=self.device, dtype=self._sqrt_lam.dtype)
         e = torch.fft.fft2(self._sqrt_lam * torch.complex(xi[0], xi[1]))

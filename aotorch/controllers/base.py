@@ -8,6 +8,10 @@ import torch
 from ..system import System
 
 
+class DivergenceError(RuntimeError):
+    """A control law diverged (non-finite residual or ensemble, collapsed ensemble spread)."""
+
+
 class Controller:
     """A control law: slopes y_k [p] -> command u_k [n_act] (rad of phase), applied during frame k+1.
 
@@ -28,6 +32,11 @@ class Controller:
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+    def prediction(self) -> torch.Tensor | None:
+        """The law's estimate of phi_{k+1} at the actuators [n_act] (None if it has none); the loop compares it
+        with the truth at log intervals (the controller itself never sees the turbulence)."""
+        return None
 
     def scalars(self) -> dict[str, torch.Tensor]:
         return {}

@@ -32,7 +32,10 @@ def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, to
     n, p = D.shape[1], D.shape[0]
     eye = torch.eye(n, device=D.device, dtype=torch.float64)
     R = r_var * torch.eye(p, device=D.device, dtype=torch.float64)
-    return solve_filter_dare(a * eye, D.double(), Q.double(), R, tol=tol, max_iter=max_iter)
+    try:
+        return solve_filter_dare(a * eye, D.double(), Q.double(), R, tol=tol, max_iter=max_iter)
+    except RiccatiError as err:
+        raise RiccatiError(f"kf Riccati solve (controller.tol={tol}, controller.max_iter={max_iter}): {err}") from None
 
 
 def augmented_gain(P: torch.Tensor, a: float, D: torch.Tensor, r_var: float) -> torch.Tensor:
@@ -133,6 +136,9 @@ class KalmanFilter(Controller):
         u = self.fit @ x_pred[:n]
         self.history.push(u)
         return u
+
+    def prediction(self) -> torch.Tensor:
+        return self.x[: self.n_act]
 
     def turbulence_changed(self, params) -> None:
         if self.mode == "retune":

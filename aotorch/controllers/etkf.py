@@ -1,0 +1,142 @@
+"""The global Ensemble Transform Kalman Filter (ETKF) control law, and the ensemble machinery LETKF reuses."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..config import ConfigError, choice, number, reject_unknown, require
+from ..linalg import etkf_analysis
+from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
+from .base import CommandHistory, Controller, DivergenceError
+
+ENSEMBLE_FIELDS = ["name", "members", "ar1", "inflation", "model_noise", "collapse_ratio", "divergence_ratio",
+                   "sampler", "noise_localisation"]
+
+
+class ETKF(Controller):
+    """ETKF on the AR1 model of :mod:`.ar1` (Hunt et al. 2007 analysis, :func:`aotorch.linalg.etkf_analysis`).
+
+    Per frame k, with the forecast ensemble X_{k|k-1} [n, m] of x = [phi_k; phi_{k-1}]:
+        y_pol_k = y_k + M_int u_{k-2},   HX = D X[phi_{k-1}] (Fried model on every member),
+        X_{k|k} = analysis(X_{k|k-1}, HX, y_pol_k, r_inv = 1 / (noise_variance + model_noise), rho),
+        X_{k+1|k} = A1 X_{k|k} + [V_k; 0],  V_k = sqrt(s (1 - a^2)) xi,  xi ~ N(0, Sigma_phi) (sampler),
+        u_k = F mean(phi_{k+1|k}),
+    s = (r0 / r0_model)^(-5/3) and a follow the turbulence parameters without any Riccati solve.
+
+    Noise localisation (``noise_localisation=true``, default): the forecast block phi_k = a phi_{k-1} + V_{k-1}
+    holds the driving noise V_{k-1}, independent of y_k by construction (y_k sees phi_{k-1} only). The exact
+    Kalman update leaves V_{k-1} untouched, so the analysis computes the ensemble transform T = (w, W) from the
+    observed block, applies it to phi_{k-1}, and sets phi_k^a = a T(phi_{k-1}) + V_{k-1}: the sampled,
+    spurious cross-covariance between V_{k-1} and the slopes is replaced by its true value 0 (a Schur
+    localisation in time). With ``false`` the transform is applied to the whole x (the textbook augmented
+    update), whose spurious V-slope correlations make the mean error grow exponentially when m is small
+    (measured: diverges at 8 m with m = 64, see the README).
+
+    Config: ``members`` m >= 2, ``ar1`` a, ``inflation`` rho >= 1, ``model_noise`` (rad^2 added to R),
+    ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see VonKarmanSampler). Divergence is checked at each log
+    interval (no per-frame host sync): the run stops with DivergenceError when the ensemble is not finite, when
+    its spread falls below ``collapse_ratio`` times its initial value, or when the innovation RMS exceeds
+    ``divergence_ratio`` times what the ensemble itself predicts, sqrt(mean var(HX) + R) (a filter that has lost
+    the turbulence: typical of too few members without localisation).
+    """
+
+    name = "etkf"
+    extra_fields: list[str] = []
+
+    def __init__(self, system, cfg, *, seed=0, cache_dir=None):
+        super().__init__(system, cfg)
+        reject_unknown(cfg, "controller", ENSEMBLE_FIELDS + self.extra_fields)
+        self.m = number(cfg, "members", "controller", int, lo=2)
+        self.a0 = self.a = parse_ar1(cfg)
+        self.inflation = number(cfg, "inflation", "controller", lo=1)
+        self.model_noise = number(cfg, "model_noise", "controller", lo=0)
+        self.collapse_ratio = number(cfg, "collapse_ratio", "controller", lo=0, hi=1, hi_open=True)
+        self.divergence_ratio = number(cfg, "divergence_ratio", "controller", lo=1, lo_open=True)
+        r_var = self.r_var = system.noise_variance + self.model_noise
+        if r_var <= 0:
+            raise ConfigError("wfs.noise_variance: the ensemble analysis needs noise_variance + "
+                              "controller.model_noise > 0")
+        dev, dt = system.device, system.dtype
+        atm = system.config.atmosphere
+        self.r0_model = atm.r0
+        method = choice(cfg, "sampler", "controller", ("auto", "fft", "cholesky"))
+        self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, dev, dt, method)
+        self.scale = 1.0
+        self.r_inv = torch.full((self.p,), 1.0 / r_var, device=dev, dtype=dt)
+        self.m_int = system.interaction_matrix
+        self.fit = system.fit_matrix
+        self.generator = torch.Generator(device=dev)
+        self.seed = seed
+        self.noise_localisation = cfg.get("noise_localisation", True)
+        require(isinstance(self.noise_localisation, bool), "controller.noise_localisation", "must be true or false")
+        self.history = CommandHistory(self.zeros_command())
+        self.reset()
+
+    def reset(self) -> None:
+        """Initial ensemble from the stationary AR1 law: phi_{-1} ~ N(0, Sigma), phi_0 = a phi_{-1} + v."""
+        self.generator.manual_seed(self.seed + 7_919)
+        prev = self.sampler.sample(self.m, self.generator) * math.sqrt(self.scale)
+        self.X = torch.cat([self._forecast(prev), prev], dim=0)
+        self.history.reset()
+        self.spread0 = float(self.X[: self.n_act].std(dim=1).mean())
+        self.k = 0
+        self.innovation_ratio = torch.ones((), device=self.X.device, dtype=self.X.dtype)
+
+    def _forecast(self, phi: torch.Tensor) -> torch.Tensor:
+        """phi_{k+1} = a phi_k + V_k for phi [n_act, m]; keeps (a, V_k) for the next analysis."""
+        self.V = math.sqrt(self.scale * (1.0 - self.a ** 2)) * self.sampler.sample(self.m, self.generator)
+        self.a_forecast = self.a
+        return self.a * phi + self.V
+
+    def analysis(self, X: torch.Tensor, HX: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """X_{k|k} [n, m] from X_{k|k-1} [n, m], HX [p, m], y_pol [p] (see noise localisation above)."""
+        n = self.n_act
+        if not self.noise_localisation:
+            return self.update(X, HX, y)
+        prev = self.update(X[n:], HX, y)
+        return torch.cat([self.a_forecast * prev + self.V, prev], dim=0)
+
+    def update(self, rows: torch.Tensor, HX: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """ETKF transform of ``rows`` [r, m] (x, or its observed block phi_{k-1}) with HX [p, m], y [p]."""
+        return etkf_analysis(rows, HX, y, self.r_inv, self.inflation)
+
+    def step(self, y: torch.Tensor) -> torch.Tensor:
+        n = self.n_act
+        y_pol = y + self.m_int @ self.history.u2
+        HX = self.system.fried.apply(self.X[n:])
+        innovation = y_pol - HX.mean(dim=1)
+        self.innovation_ratio = (innovation.square().mean() / (HX.var(dim=1).mean() + self.r_var)).sqrt()
+        Xa = self.analysis(self.X, HX, y_pol)
+        self.X = torch.cat([self._forecast(Xa[:n]), Xa[:n]], dim=0)
+        u = self.fit @ self.prediction()
+        self.history.push(u)
+        self.k += 1
+        return u
+
+    def prediction(self) -> torch.Tensor:
+        """The forecast mean of phi_{k+1} [n_act] (what the command is computed from)."""
+        return self.X[: self.n_act].mean(dim=1)
+
+    def turbulence_changed(self, params) -> None:
+        self.a, self.scale = scaled_model(self.a0, self.r0_model, params)
+
+    def scalars(self) -> dict:
+        spread = self.X[: self.n_act].std(dim=1).mean()
+        value = float(spread)
+        if not math.isfinite(value) or not bool(torch.isfinite(self.X).all()):
+            raise DivergenceError(f"{self.name}: the ensemble became non-finite by frame {self.k}")
+        if value < self.collapse_ratio * self.spread0:
+            raise DivergenceError(f"{self.name}: ensemble spread collapsed to {value:.3g} rad (initial "
+                                  f"{self.spread0:.3g}) by frame {self.k}; raise controller.inflation")
+        ratio = float(self.innovation_ratio)
+        if ratio > self.divergence_ratio:
+            raise DivergenceError(f"{self.name}: diverged by frame {self.k}: innovations are {ratio:.3g} times what "
+                                  f"the ensemble predicts (limit controller.divergence_ratio = "
+                                  f"{self.divergence_ratio}); use more members, localisation or model_noise")
+        return {"spread": spread, "innovation_ratio": self.innovation_ratio}
+
+    def summary(self) -> dict:
+        return {"members": self.m, "ar1": self.a0, "inflation": self.inflation, "model_noise": self.model_noise,
+                "sampler": self.sampler.method, "sampler_torus": self.sampler.T,
+                "noise_localisation": self.noise_localisation, "sampler_clipped_fraction": self.sampler.clipped_fraction}

@@ -1,0 +1,121 @@
+"""The local ETKF (LETKF): every domain's analysis in one batched eigendecomposition, plus piston removal."""
+from __future__ import annotations
+
+import torch
+
+from ..config import choice, number, require
+from ..geometry import decompose
+from ..linalg import etkf_analysis
+from .etkf import ETKF
+
+
+class LETKF(ETKF):
+    """Domain-decomposed ETKF (Hunt et al. 2007, sec. 2.3; the paper's local ETKF).
+
+    The actuators are split into B estimation domains (:func:`aotorch.geometry.decompose`); domain b analyses its
+    local state (its actuators in both blocks of x) with the slopes of its observation region. All domains are
+    padded to n_max / p_max and stacked:
+
+        Xl = [X; 0][state_idx]  [B, n_max, m],   HXl = [HX; 0][obs_idx]  [B, p_max, m],
+        yl = [y; 0][obs_idx],   r_inv_l = [r_inv; 0][obs_idx] * taper   [B, p_max],
+        Xa_l = etkf_analysis(Xl, HXl, yl, r_inv_l, rho)     (one batched eigh of [B, m, m]),
+
+    then the estimation-domain rows are scattered back (each actuator belongs to exactly one domain). Padded
+    state rows are zero and padded observations have r_inv = 0, so padding changes nothing.
+
+    Differential pistons (``piston=remove``): slopes inside a domain do not see its mean, so the reassembled
+    mean has steps between domains. With E [n_act, B] the domain indicator and G = D E [p, B] (non-zero only on
+    subapertures straddling a boundary), the offsets c = argmin ||D(phi_bar_{k-1} + E c) - y_pol||^2 + eps ||c||^2
+    (eps removes the unobservable global piston) are added to both blocks of the analysed mean: to every member
+    (``piston_in_loop=true``, the ensemble itself is corrected) or only to the mean the command is computed from
+    (``piston_in_loop=false``, a post-processing).
+
+    Optional ``taper`` (subapertures): r_inv_l *= exp(-dist^2 / (2 taper^2)), dist from the domain centre to the
+    subaperture centre beyond the domain's own half-width (the Gaspari-Cohn-like localisation of Hunt 2007).
+    """
+
+    name = "letkf"
+    extra_fields = ["domains_per_side", "margin", "min_actuators", "piston", "piston_in_loop", "taper"]
+
+    def __init__(self, system, cfg, *, seed=0, cache_dir=None):
+        super().__init__(system, cfg, seed=seed, cache_dir=cache_dir)
+        g = system.geometry
+        dev, dt = system.device, system.dtype
+        per_side = number(cfg, "domains_per_side", "controller", int, lo=1, hi=g.n_subaps + 1)
+        margin = number(cfg, "margin", "controller", int, lo=0, hi=g.n_subaps)
+        min_act = number(cfg, "min_actuators", "controller", int, lo=1)
+        self.piston = choice(cfg, "piston", "controller", ("none", "remove"))
+        require(isinstance(cfg.get("piston_in_loop"), bool), "controller.piston_in_loop", "must be true or false")
+        self.piston_in_loop = cfg["piston_in_loop"]
+        taper = cfg.get("taper")
+        self.taper = None if taper is None else number(cfg, "taper", "controller", lo=0, lo_open=True)
+        self.dec = decompose(g, per_side, margin, min_act)
+        n = g.n_actuators
+        self._layout = {}
+        for blocks in (1, 2):     # x = [phi_k; phi_{k-1}] (2 n rows) or its observed block phi_{k-1} (n rows)
+            state_idx, obs_idx = self.dec.padded_indices(n, g.n_valid_subaps, blocks)
+            self._layout[blocks * n] = self._scatter_plan(torch.as_tensor(state_idx, device=dev), blocks * n)
+        self.obs_idx = torch.as_tensor(obs_idx, device=dev)
+        self.r_inv_local = torch.cat([self.r_inv, self.r_inv.new_zeros(1)])[self.obs_idx] * self._taper(dev, dt)
+        E = torch.zeros(n, self.dec.n_domains, device=dev, dtype=dt)
+        E[torch.arange(n, device=dev), torch.as_tensor(self.dec.domain_of_actuator, device=dev)] = 1.0
+        self.E = E
+        G = system.fried.apply(E)                                # [p, B]: non-zero on boundary subapertures only
+        gram = G.T @ G
+        eps = 1e-9 * float(gram.diagonal().max())
+        eye = torch.eye(gram.shape[0], device=dev, dtype=dt)
+        self.piston_solve = torch.linalg.solve(gram + eps * eye, G.T)   # [B, p]
+        self.offsets = torch.zeros(n, device=dev, dtype=dt)
+
+    @staticmethod
+    def _scatter_plan(idx: torch.Tensor, rows: int):
+        """(gather index [B, r_max] with sentinel ``rows``, destination rows, source positions in [B * r_max])."""
+        valid = idx < rows
+        return idx, idx[valid], torch.nonzero(valid.flatten()).squeeze(1)
+
+    def _taper(self, dev, dt) -> torch.Tensor:
+        """[B, p_max] localisation weights (ones without a taper)."""
+        ones = torch.ones(self.obs_idx.shape, device=dev, dtype=dt)
+        if self.taper is None:
+            return ones
+        g = self.system.geometry
+        rc = torch.as_tensor(g.subap_rc, device=dev, dtype=dt) + 0.5      # subap centres on the actuator grid
+        rc = torch.cat([rc, rc, rc.new_zeros(1, 2)])[self.obs_idx]         # [B, p_max, 2]
+        centre = torch.as_tensor(self.dec.centres, device=dev, dtype=dt)[:, None, :]
+        half = torch.as_tensor([0.5 * (len(a) ** 0.5) for a in self.dec.actuators], device=dev, dtype=dt)
+        dist = ((rc - centre).abs().amax(dim=-1) - half[:, None]).clamp(min=0)
+        return torch.exp(-0.5 * (dist / self.taper) ** 2)
+
+    def update(self, rows: torch.Tensor, HX: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Local transforms of ``rows`` [r, m] (r = 2 n_act for x, n_act for phi_{k-1}), one batched analysis."""
+        m = rows.shape[1]
+        idx, dst, src = self._layout[rows.shape[0]]
+        Xl = torch.cat([rows, rows.new_zeros(1, m)])[idx]                      # [B, r_max, m]
+        HXl = torch.cat([HX, HX.new_zeros(1, m)])[self.obs_idx]                # [B, p_max, m]
+        yl = torch.cat([y, y.new_zeros(1)])[self.obs_idx]                      # [B, p_max]
+        Xa_l = etkf_analysis(Xl, HXl, yl, self.r_inv_local, self.inflation)
+        out = torch.empty_like(rows)
+        out[dst] = Xa_l.reshape(-1, m)[src]
+        if self.piston == "remove":
+            n = self.n_act
+            c = self.piston_solve @ (y - self.system.fried.apply(out[-n:].mean(dim=1)))
+            shift = self.E @ c
+            blocks = rows.shape[0] // n
+            if self.piston_in_loop:
+                out = out + shift.repeat(blocks)[:, None]
+            else:
+                # post-processing: phi_k^a carries the same offset as phi_{k-1}^a (times a in the localised form)
+                self.offsets = shift * (self.a_forecast if blocks == 1 else 1.0)
+        return out
+
+    def prediction(self) -> torch.Tensor:
+        mean = self.X[: self.n_act].mean(dim=1)
+        if self.piston == "remove" and not self.piston_in_loop:
+            mean = mean + self.a * self.offsets
+        return mean
+
+    def summary(self) -> dict:
+        out = super().summary()
+        out.update({"n_domains": self.dec.n_domains, "n_max": self.dec.n_max, "p_max": self.dec.p_max,
+                    "piston": self.piston, "piston_in_loop": self.piston_in_loop, "taper": self.taper})
+        return out

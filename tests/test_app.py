@@ -1,0 +1,246 @@
+"""``python -m aotorch`` (the Hydra app) end to end, as a user runs it: exit status, summary.json, TensorBoard
+events (read back with tensorboard's own reader), config errors and multirun sweeps.
+
+Every run writes under a pytest tmp dir (hydra.run.dir / hydra.sweep.dir, sim.cache_dir); the repository is
+the working directory, so the app finds conf/ exactly as from a checkout. Each invocation costs mostly
+interpreter + torch start-up, so all of them are launched once, concurrently (one per core), by the module
+fixture ``app_runs``; the tests then inspect the results.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import math
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parent.parent
+SUMMARY_KEYS = {"telescope", "controller", "n_actuators", "n_subaps", "n", "p", "steps", "burn_in",
+                "coherent_energy", "residual_variance", "open_loop_variance", "wall_s", "ms_per_step", "device",
+                "dtype", "seed"}
+STEPS, BURN_IN = 300, 50
+CUDA = torch.cuda.is_available()
+
+
+def app_env() -> dict:
+    env = dict(os.environ)
+    env.pop("HYDRA_FULL_ERROR", None)          # the default user experience: no stack traces
+    env.setdefault("OMP_NUM_THREADS", "1")     # small 8 m runs: intra-op threads only add contention
+    return env
+
+
+def summaries(folder: Path) -> list[Path]:
+    return sorted(Path(p) for p in glob.glob(str(folder / "**" / "summary.json"), recursive=True))
+
+
+# ---------------------------------------------------------------------------------------------- the runs
+
+SHORT = ("sim.steps=50", "sim.burn_in=10")
+# (id, overrides, the field the one-line error must name, or a tuple of acceptable fields)
+BAD = [
+    ("gain", ("controller.gain=-1",), "controller.gain"),
+    ("noise", ("wfs.noise_variance=-0.1",), "wfs.noise_variance"),
+    ("threshold0", ("telescope.transmission_threshold=0",), "telescope.transmission_threshold"),
+    ("threshold1.5", ("telescope.transmission_threshold=1.5",), "telescope.transmission_threshold"),
+    ("burn_in", ("sim.steps=10", "sim.burn_in=20"), "sim.burn_in"),
+    ("dtype", ("sim.dtype=float16",), "sim.dtype"),
+    ("steps", ("sim.steps=-5",), "sim.steps"),
+    ("kf_ar1", ("controller=kf", "controller.ar1=1.0"), "controller.ar1"),
+    ("kf_no_noise", ("controller=kf", "wfs.noise_variance=0"), "wfs.noise_variance"),
+    ("fractions", ("atmosphere.fractions=[0.5,0.5,0.5]",), "atmosphere.fractions"),
+    ("cuda", ("sim.device=cuda",), "sim.device"),
+    # beyond the obvious ranges: malformed lists, non-finite layer parameters, an impossible geometry and a
+    # Riccati solve that cannot converge; config.py promises a one-line ConfigError naming the field for
+    # "every error a user can make"
+    ("fractions_text", ("atmosphere.fractions=[a,b,c]",), "atmosphere.fractions"),
+    ("speeds_scalar", ("atmosphere.speeds=5",), "atmosphere.speeds"),
+    ("speeds_inf", ("atmosphere.speeds=[inf,1,1]",), "atmosphere.speeds"),
+    ("pixels_per_subap", ("telescope.pixels_per_subap=2",),
+     ("telescope.pixels_per_subap", "telescope.transmission_threshold")),
+    ("kf_max_iter", ("controller=kf", "controller.max_iter=1"), ("controller.max_iter", "controller.tol")),
+]
+# Hydra rejects these itself (unknown option of a config group): non-zero exit, names the group
+HYDRA_BAD = [("telescope99m", ("telescope=99m",), "telescope"), ("controller_foo", ("controller=foo",), "controller")]
+
+
+def with_short(overrides):
+    touches_steps = any(o.startswith(("sim.steps=", "sim.burn_in=")) for o in overrides)
+    return (*(() if touches_steps else SHORT), *overrides)
+
+
+def jobs() -> dict[str, tuple[str, ...]]:
+    """name -> the app's arguments (after the common hydra.run.dir / sim.progress / sim.cache_dir)."""
+    out = {
+        "default": (f"sim.steps={STEPS}", f"sim.burn_in={BURN_IN}"),
+        "steps0_40m": ("telescope=40m", "sim.steps=0"),
+        "multirun": ("-m", "controller.gain=0.3,0.5", "sim.steps=100", "sim.burn_in=10"),
+    }
+    for name, overrides, _ in BAD + HYDRA_BAD:
+        if name == "cuda" and CUDA:
+            continue
+        out[name] = with_short(overrides)
+    return out
+
+
+@pytest.fixture(scope="module")
+def app_runs(tmp_path_factory):
+    """name -> (tmp dir of the run, CompletedProcess); the runs go concurrently, one per core."""
+    root = tmp_path_factory.mktemp("app")
+
+    def one(item):
+        name, args = item
+        tmp = root / name
+        tmp.mkdir()
+        out_dir = f"hydra.sweep.dir={tmp / 'multi'}" if "-m" in args else f"hydra.run.dir={tmp / 'run'}"
+        cmd = [sys.executable, "-m", "aotorch", *args, out_dir, "sim.progress=false",
+               f"sim.cache_dir={tmp / 'cache'}"]
+        proc = subprocess.run(cmd, cwd=REPO, env=app_env(), capture_output=True, text=True, timeout=300)
+        return name, (tmp, proc)
+
+    # longest first, so that the pool does not end on a long run alone
+    order = sorted(jobs().items(), key=lambda kv: kv[0] not in ("default", "multirun", "steps0_40m"))
+    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
+        return dict(pool.map(one, order))
+
+
+# ---------------------------------------------------------------------------------------------- default run
+
+
+@pytest.fixture(scope="module")
+def default_run(app_runs):
+    tmp, proc = app_runs["default"]
+    return tmp / "run", proc
+
+
+@pytest.fixture(scope="module")
+def default_summary(default_run):
+    run_dir, proc = default_run
+    assert proc.returncode == 0, proc.stderr
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def events(default_run, default_summary):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(default_run[0]), size_guidance={"scalars": 0})   # 0: keep every event
+    acc.Reload()
+    return acc
+
+
+def test_default_run_exits_0_and_prints_the_result(default_run):
+    _, proc = default_run
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "telescope=8m" in proc.stdout and "controller=integrator" in proc.stdout
+    assert f"steps={STEPS}" in proc.stdout and "coherent_energy=" in proc.stdout
+
+
+def test_summary_keys_and_geometry(default_summary):
+    s = default_summary
+    assert SUMMARY_KEYS <= set(s), SUMMARY_KEYS - set(s)
+    assert (s["telescope"], s["controller"]) == ("8m", "integrator")
+    assert (s["n_actuators"], s["n_subaps"], s["n"], s["p"]) == (241, 208, 482, 416)
+    assert (s["steps"], s["burn_in"], s["seed"]) == (STEPS, BURN_IN, 0)
+    assert (s["device"], s["dtype"]) == ("cpu", "float64")
+
+
+def test_summary_metrics_are_consistent(default_summary):
+    s = default_summary
+    assert 0.5 < s["coherent_energy"] <= 1.0                      # the default 8 m loop is closed
+    assert 0 < s["residual_variance"] < 0.05 * s["open_loop_variance"]
+    # Jensen: mean(exp(-s2)) >= exp(-mean(s2))
+    assert s["coherent_energy"] >= math.exp(-s["residual_variance"]) * (1 - 1e-12)
+    assert s["wall_s"] > 0 and s["ms_per_step"] > 0
+    assert s["ms_per_step"] <= 1e3 * s["wall_s"]
+
+
+def test_tensorboard_event_file_is_written(default_run, default_summary):
+    assert glob.glob(str(default_run[0] / "events.out.tfevents.*"))
+
+
+def test_tensorboard_per_frame_coherent_energy(events):
+    tags = events.Tags()["scalars"]
+    assert "coherent_energy/frame" in tags and "residual_variance/frame" in tags
+    ce = events.Scalars("coherent_energy/frame")
+    rv = events.Scalars("residual_variance/frame")
+    assert [e.step for e in ce] == list(range(STEPS))            # one value per frame, every frame
+    assert [e.step for e in rv] == list(range(STEPS))
+    for e, r in zip(ce, rv):
+        # both stored as float32: the rounding of sigma^2 (relative 6e-8) moves exp(-sigma^2) by sigma^2 * 6e-8
+        assert e.value == pytest.approx(math.exp(-r.value), rel=1e-6 * (1 + r.value))
+
+
+def test_tensorboard_running_mean_matches_summary(events, default_summary):
+    tags = events.Tags()["scalars"]
+    assert "coherent_energy/running_mean" in tags
+    rm = events.Scalars("coherent_energy/running_mean")
+    assert [e.step for e in rm] == list(range(BURN_IN, STEPS))   # after the burn-in only
+    assert rm[-1].value == pytest.approx(default_summary["coherent_energy"], abs=1e-6)
+    # and the summary is the mean of the logged per-frame values (float32 in the event file)
+    ce = [e.value for e in events.Scalars("coherent_energy/frame")][BURN_IN:]
+    assert sum(ce) / len(ce) == pytest.approx(default_summary["coherent_energy"], rel=1e-6)
+    rv = [e.value for e in events.Scalars("residual_variance/frame")][BURN_IN:]
+    assert sum(rv) / len(rv) == pytest.approx(default_summary["residual_variance"], rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------- steps = 0
+
+
+def test_steps_0_at_40m_writes_the_geometry_only(app_runs):
+    tmp, proc = app_runs["steps0_40m"]
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((tmp / "run" / "summary.json").read_text())
+    assert s["telescope"] == "40m" and s["steps"] == 0
+    assert (s["n_actuators"], s["n_subaps"], s["n"], s["p"]) == (5177, 5016, 10354, 10032)
+    assert "coherent_energy" not in s                              # nothing was simulated
+    assert not glob.glob(str(tmp / "run" / "events.out.tfevents.*"))
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("name, overrides, field", BAD, ids=[c[0] for c in BAD])
+def test_bad_input_fails_with_one_clear_line(app_runs, name, overrides, field):
+    if name == "cuda" and CUDA:
+        pytest.skip("a CUDA device is available: sim.device=cuda is valid here")
+    tmp, proc = app_runs[name]
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("aotorch: error: "), lines[0]
+    fields = (field,) if isinstance(field, str) else field
+    assert any(f in lines[0] for f in fields), lines[0]
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert not summaries(tmp), summaries(tmp)
+    assert not glob.glob(str(tmp / "run" / "events.out.tfevents.*"))
+
+
+@pytest.mark.parametrize("name, overrides, group", HYDRA_BAD, ids=[c[0] for c in HYDRA_BAD])
+def test_unknown_preset_is_rejected_by_hydra(app_runs, name, overrides, group):
+    tmp, proc = app_runs[name]
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert group in proc.stderr
+    assert not summaries(tmp)
+
+
+# ---------------------------------------------------------------------------------------------- multirun
+
+
+def test_multirun_sweep_writes_one_summary_per_job(app_runs):
+    tmp, proc = app_runs["multirun"]
+    assert proc.returncode == 0, proc.stderr
+    found = summaries(tmp / "multi")
+    assert len(found) == 2, found
+    runs = [json.loads(p.read_text()) for p in found]
+    assert sorted(s["gain"] for s in runs) == [0.3, 0.5]
+    for s in runs:
+        assert s["steps"] == 100 and s["burn_in"] == 10 and 0 < s["coherent_energy"] <= 1
+    assert not (tmp / "run").exists()                               # a sweep writes only under its sweep dir
