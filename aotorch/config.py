@@ -6,6 +6,7 @@ Every error a user can make raises :class:`ConfigError` with one line naming the
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
@@ -203,6 +204,19 @@ class RunConfig:
     atmosphere: AtmosphereConfig
     sim: SimConfig
     controller: Mapping[str, Any]
+
+
+CONF_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
+
+
+def compose(overrides: list[str] = ()) -> dict:
+    """The composed config of ``python -m aotorch <overrides>`` as a plain dict, for scripts and benchmarks."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = hydra_compose("config", overrides=list(overrides))
+    return OmegaConf.to_container(cfg, resolve=True)
 
 
 def parse_config(cfg: Mapping[str, Any]) -> RunConfig:

@@ -40,6 +40,10 @@ class System:
         """M_int = S N [p, n_act], the true slopes of each actuator poke."""
         return self.dm.interaction_matrix(self.wfs)
 
+    def dm_slopes(self, u: torch.Tensor) -> torch.Tensor:
+        """S N u [..., p]: the WFS slopes of the DM surface of commands u [..., n_act] (= M_int u)."""
+        return self.wfs.slopes(self.dm.surface(u))
+
     @cached_property
     def fit_matrix(self) -> torch.Tensor:
         """F [n_act, n_act]: phase at the actuators -> commands (see DeformableMirror.fit_matrix)."""

@@ -23,7 +23,7 @@ sim:
   log_interval: 100        # frames between host syncs / TensorBoard writes
   image_interval: 500      # frames between residual-phase images (0: none)
   progress: true
-  cache_dir: ${hydra:runtime.cwd}/runs/cache   # offline results (Riccati gains) shared by sweeps
+  cache_dir: runs/cache    # offline results (Riccati gains) shared by sweeps (relative to the launch dir)
 
 hydra:
   run:

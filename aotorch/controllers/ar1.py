@@ -21,11 +21,30 @@ from ..config import number, require
 from ..geometry import Geometry
 
 
-def torus_size(n_side: int, pitch: float, L0: float) -> int:
-    """Smallest power of two >= max(2 n_side, 2.5 L0 / pitch): exact minimum-image distances between all
-    actuator pairs, and room for the Von Karman correlation so that the circulant embedding stays positive."""
+def _smooth_sizes(start: int):
+    """5-smooth integers >= start (FFT-friendly sizes), in increasing order."""
+    n = start
+    while True:
+        k = n
+        for f in (2, 3, 5):
+            while k % f == 0:
+                k //= f
+        if k == 1:
+            yield n
+        n += 1
+
+
+def torus_size(n_side: int, pitch: float, L0: float, r0: float = 1.0) -> tuple[int, np.ndarray]:
+    """The smallest 5-smooth T >= max(2 n_side, 2.5 L0 / pitch) whose circulant embedding of the Von Karman
+    covariance is non-negative (exact minimum-image distances for every actuator pair, no clipping; gives up
+    after 4x and clips). Returns (T, eigenvalues lambda [T, T])."""
     need = max(2 * n_side, math.ceil(2.5 * L0 / pitch))
-    return 1 << (need - 1).bit_length()
+    for T in _smooth_sizes(need):
+        i = np.arange(T)
+        i = np.minimum(i, T - i)
+        lam = np.fft.fft2(von_karman_covariance(pitch * np.hypot(i[:, None], i[None, :]), r0, L0)).real
+        if lam.min() >= -1e-12 * lam.max() or T >= 4 * need:
+            return T, lam
 
 
 class VonKarmanSampler:
@@ -36,10 +55,12 @@ class VonKarmanSampler:
     parts that are two independent samples of covariance circ(c). Negative lambda (a too small torus) are clipped
     to 0 and :attr:`covariance` is then the clipped embedding's covariance, computed exactly, never B_VK silently.
 
-    Cost per draw of m members: ceil(m/2) complex FFTs of T x T, about 2.5 m T^2 log2(T^2) flop
-    (40 m, T = 256, m = 197: 0.4 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a dense Cholesky factor.
+    Cost per draw of m members: m T^2 / 2 normal draws and ceil(m/2) complex FFTs of T x T, about
+    2.5 m T^2 log2(T^2) flop (40 m, T = 180, m = 197: 0.2 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a
+    dense Cholesky factor.
     ``method="cholesky"`` draws L xi with L the Cholesky factor of :attr:`covariance` (same law, cheaper for
-    small pupils); ``auto`` picks the method with the smaller flop count (Cholesky at 8 m, FFT from 16 m up).
+    small pupils: the FFT's cost is dominated by drawing T^2 normals per two members); ``auto`` takes Cholesky up
+    to 1000 actuators (8 m, 16 m) and the FFT above (40 m).
 
     Args:
         geometry: actuator grid; r0, L0 in m (r0 at the science wavelength); device, dtype of the samples;
@@ -47,13 +68,7 @@ class VonKarmanSampler:
     """
 
     def __init__(self, geometry: Geometry, r0: float, L0: float, device, dtype, method: str = "auto"):
-        n_side = geometry.n_subaps + 1
-        self.T = torus_size(n_side, geometry.pitch, L0)
-        i = np.arange(self.T)
-        i = np.minimum(i, self.T - i)
-        dist = geometry.pitch * np.hypot(i[:, None], i[None, :])
-        c = von_karman_covariance(dist, r0, L0)
-        lam = np.fft.fft2(c).real
+        self.T, lam = torus_size(geometry.n_subaps + 1, geometry.pitch, L0, r0)
         self.clipped_fraction = float(-lam[lam < 0].sum() / np.abs(lam).sum())
         lam = np.clip(lam, 0.0, None)
         c_emb = np.fft.ifft2(lam).real                             # covariance of the embedding (== c if lam >= 0)
@@ -67,8 +82,8 @@ class VonKarmanSampler:
         self._flat = torch.as_tensor(rc[:, 0] * self.T + rc[:, 1], device=device)
         self.device, self.dtype = torch.device(device), dtype
         n = geometry.n_actuators
-        if method == "auto":
-            method = "cholesky" if 2 * n * n < 2.5 * self.T ** 2 * math.log2(self.T ** 2) else "fft"
+        if method == "auto":      # measured on 2 CPU cores: Cholesky is faster up to 16 m (877 actuators)
+            method = "cholesky" if n <= 1000 else "fft"
         if method not in ("fft", "cholesky"):
             raise ValueError(f"controller.sampler must be one of auto, fft, cholesky, got {method!r}")
         self.method = method

@@ -51,16 +51,23 @@ class Controller:
         return torch.zeros(self.n_act, device=self.system.device, dtype=self.system.dtype)
 
 
-class CommandHistory:
-    """The two most recent commands, for the pseudo-open-loop slopes y_pol_k = y_k + M_int u_{k-2}."""
+class PseudoOpenLoop:
+    """Pseudo-open-loop slopes y_pol_k = y_k + S N u_{k-2}: what the WFS would measure without the DM.
 
-    def __init__(self, zeros: torch.Tensor):
-        self._zeros = zeros
+    Exact because the WFS S and the DM N are linear; S N u is computed from the surface (no dense interaction
+    matrix, so it scales to 40 m). Keeps the two most recent commands of the two-frame-delay loop.
+    """
+
+    def __init__(self, system: System):
+        self.system = system
         self.reset()
 
     def reset(self) -> None:
-        self.u1 = self._zeros.clone()    # u_{k-1}
-        self.u2 = self._zeros.clone()    # u_{k-2}
+        zeros = torch.zeros(self.system.geometry.n_actuators, device=self.system.device, dtype=self.system.dtype)
+        self.u1, self.u2 = zeros, zeros.clone()     # u_{k-1}, u_{k-2}
+
+    def __call__(self, y: torch.Tensor) -> torch.Tensor:
+        return y + self.system.dm_slopes(self.u2)
 
     def push(self, u: torch.Tensor) -> None:
         self.u2, self.u1 = self.u1, u

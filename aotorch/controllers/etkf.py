@@ -8,7 +8,7 @@ import torch
 from ..config import ConfigError, choice, number, reject_unknown, require
 from ..linalg import etkf_analysis
 from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
-from .base import CommandHistory, Controller, DivergenceError
+from .base import Controller, DivergenceError, PseudoOpenLoop
 
 ENSEMBLE_FIELDS = ["name", "members", "ar1", "inflation", "model_noise", "collapse_ratio", "divergence_ratio",
                    "sampler", "noise_localisation"]
@@ -64,13 +64,12 @@ class ETKF(Controller):
         self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, dev, dt, method)
         self.scale = 1.0
         self.r_inv = torch.full((self.p,), 1.0 / r_var, device=dev, dtype=dt)
-        self.m_int = system.interaction_matrix
         self.fit = system.fit_matrix
         self.generator = torch.Generator(device=dev)
         self.seed = seed
         self.noise_localisation = cfg.get("noise_localisation", True)
         require(isinstance(self.noise_localisation, bool), "controller.noise_localisation", "must be true or false")
-        self.history = CommandHistory(self.zeros_command())
+        self.pol = PseudoOpenLoop(system)
         self.reset()
 
     def reset(self) -> None:
@@ -78,7 +77,7 @@ class ETKF(Controller):
         self.generator.manual_seed(self.seed + 7_919)
         prev = self.sampler.sample(self.m, self.generator) * math.sqrt(self.scale)
         self.X = torch.cat([self._forecast(prev), prev], dim=0)
-        self.history.reset()
+        self.pol.reset()
         self.spread0 = float(self.X[: self.n_act].std(dim=1).mean())
         self.k = 0
         self.innovation_ratio = torch.ones((), device=self.X.device, dtype=self.X.dtype)
@@ -103,14 +102,14 @@ class ETKF(Controller):
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act
-        y_pol = y + self.m_int @ self.history.u2
+        y_pol = self.pol(y)
         HX = self.system.fried.apply(self.X[n:])
         innovation = y_pol - HX.mean(dim=1)
         self.innovation_ratio = (innovation.square().mean() / (HX.var(dim=1).mean() + self.r_var)).sqrt()
         Xa = self.analysis(self.X, HX, y_pol)
         self.X = torch.cat([self._forecast(Xa[:n]), Xa[:n]], dim=0)
         u = self.fit @ self.prediction()
-        self.history.push(u)
+        self.pol.push(u)
         self.k += 1
         return u
 

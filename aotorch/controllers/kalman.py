@@ -12,7 +12,7 @@ import torch
 from ..config import choice, number, reject_unknown
 from ..linalg import RiccatiError, solve_filter_dare
 from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
-from .base import CommandHistory, Controller
+from .base import Controller, PseudoOpenLoop
 
 CACHE_VERSION = 1
 
@@ -74,13 +74,12 @@ class KalmanFilter(Controller):
         self.r0_model = atm.r0
         self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, "cpu", torch.float64)
         self.D = system.fried.dense()
-        self.m_int = system.interaction_matrix
         self.fit = system.fit_matrix
         self.r_var = system.noise_variance + self.model_noise
         self.retunes, self.retune_s = 0, 0.0
         self._set_gain(self.a, 1.0)
         self.riccati_s0, self.cache_hit0 = self.riccati_s, self.cache_hit
-        self.history = CommandHistory(self.zeros_command())
+        self.pol = PseudoOpenLoop(system)
         self.reset()
 
     def _cache_key(self, a: float, scale: float) -> str:
@@ -123,18 +122,18 @@ class KalmanFilter(Controller):
 
     def reset(self) -> None:
         self.x = torch.zeros(2 * self.n_act, device=self.system.device, dtype=self.system.dtype)
-        self.history.reset()
+        self.pol.reset()
         self.innovation_rms = torch.zeros((), device=self.system.device, dtype=self.system.dtype)
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act
-        y_pol = y + self.m_int @ self.history.u2
+        y_pol = self.pol(y)
         innovation = y_pol - self.D @ self.x[n:]
         self.innovation_rms = innovation.square().mean().sqrt()
         x_pred = torch.cat([self.a * self.x[:n], self.x[:n]]) + self.A1H @ innovation
         self.x = x_pred
         u = self.fit @ x_pred[:n]
-        self.history.push(u)
+        self.pol.push(u)
         return u
 
     def prediction(self) -> torch.Tensor:

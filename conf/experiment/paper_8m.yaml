@@ -1,0 +1,8 @@
+# @package _global_
+# The paper's section 3.1 set-up: 8 m, 16x16 SH, 5000 frames (10 s) at 500 Hz.
+defaults:
+  - override /telescope: 8m
+sim:
+  steps: 5000
+  burn_in: 500
+  image_interval: 0
