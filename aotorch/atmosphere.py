@@ -177,7 +177,7 @@ def piston_removed_variance(D: float, r0: float, L0: float) -> float:
     return float(von_karman_covariance(0.0, r0, L0)) - total
 
 
-def _fft_size(n: int) -> int:
+def fft_size(n: int) -> int:
     """Smallest integer >= n whose only prime factors are 2, 3 and 5."""
     m = max(int(n), 1)
     while True:
@@ -311,7 +311,7 @@ def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: 
     L0 = _require_positive("L0", L0)
     if _require_positive("oversample", oversample) < 1:
         raise ValueError(f"oversample must be >= 1, got {oversample!r}")
-    size = _fft_size(math.ceil(oversample * n))
+    size = fft_size(math.ceil(oversample * n))
     generator = torch.Generator().manual_seed(seed)
     screens = _von_karman_rect_screens(count, size, size, pixel_scale, r0, L0, generator)
     return screens[:, :n, :n].to(device=device, dtype=dtype).contiguous()
@@ -450,7 +450,7 @@ class FrozenFlowAtmosphere:
         self._origin = start[:, :, None] - disp  # window origin (row, col) in layer pixels
 
         extent = self.n_pix + np.ceil(travel).astype(int) + _PATH_MARGIN  # [layer, 2]
-        grid = [_fft_size(max(math.ceil(oversample * self.n_pix),
+        grid = [fft_size(max(math.ceil(oversample * self.n_pix),
                               int(extent[:, a].max()) + math.ceil((oversample - 1) * self.n_pix)))
                 for a in (0, 1)]
         generator = torch.Generator().manual_seed(self.seed)

@@ -67,10 +67,12 @@ class TelescopeConfig:
     domains_per_side: int | None = None
     domain_margin: int | None = None
     domain_min_actuators: int | None = None
+    dm_fit: str | None = None
 
     @classmethod
     def parse(cls, cfg: Mapping[str, Any]) -> "TelescopeConfig":
-        """The domain_* fields are the LETKF presets of this telescope, read by conf/controller/letkf.yaml."""
+        """The domain_* fields are the LETKF presets of this telescope (read by conf/controller/letkf.yaml) and
+        dm_fit its default DM fit (read by dm.fit in conf/config.yaml)."""
         p = "telescope"
         reject_unknown(cfg, p, [f.name for f in fields(cls)])
         return cls(name=str(cfg.get("name", "custom")),
@@ -78,7 +80,7 @@ class TelescopeConfig:
                    n_subaps=number(cfg, "n_subaps", p, int, lo=2),
                    pixels_per_subap=number(cfg, "pixels_per_subap", p, int, lo=2),
                    transmission_threshold=number(cfg, "transmission_threshold", p, lo=0, hi=1, lo_open=True),
-                   **{k: cfg.get(k) for k in ("domains_per_side", "domain_margin", "domain_min_actuators")})
+                   **{k: cfg.get(k) for k in ("domains_per_side", "domain_margin", "domain_min_actuators", "dm_fit")})
 
 
 @dataclass(frozen=True)
@@ -159,6 +161,7 @@ class SimConfig:
     noise_variance: float
     dm_coupling: float
     wfs_model: str
+    dm_fit: str
     cache_dir: str
 
     @classmethod
@@ -168,7 +171,7 @@ class SimConfig:
                  "cache_dir"]
         reject_unknown(sim, p, known)
         reject_unknown(wfs, "wfs", ["noise_variance", "model"])
-        reject_unknown(dm, "dm", ["coupling"])
+        reject_unknown(dm, "dm", ["coupling", "fit"])
         steps = number(sim, "steps", p, int, lo=0)
         burn_in = number(sim, "burn_in", p, int, lo=0)
         require(steps == 0 or burn_in < steps, "sim.burn_in",
@@ -183,6 +186,7 @@ class SimConfig:
                    noise_variance=number(wfs, "noise_variance", "wfs", lo=0),
                    dm_coupling=number(dm, "coupling", "dm", lo=0, hi=1, lo_open=True, hi_open=True),
                    wfs_model=choice(wfs, "model", "wfs", ("fried", "gradient")),
+                   dm_fit=choice(dm, "fit", "dm", ("interpolate", "minimum_variance")),
                    cache_dir=str(sim.get("cache_dir") or "runs/cache"))
 
     @property

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from .geometry import Geometry
@@ -57,6 +58,44 @@ class DeformableMirror:
         """
         m = self.influence_at_actuators()
         return torch.cholesky_inverse(torch.linalg.cholesky(m))
+
+    def minimum_variance_fit(self, L0: float, chunk: int = 8192) -> torch.Tensor:
+        """F = (N_P^T N_P)^{-1} N_P^T Sigma_pa Sigma_aa^{-1} [n_act, n_act]: the commands minimising
+        E || N u - phi ||^2 over the pupil pixels P given the phase at the actuators, for Von Karman phase.
+
+        Sigma_pa Sigma_aa^{-1} phi_a is the conditional mean of the pupil phase given its actuator values (the
+        Von Karman interpolation, independent of r0); N_P [n_pix_pupil, n_act] is the DM on the pupil pixels.
+        Sigma is evaluated by linear interpolation of B_VK(r) tabulated every D / 2^16 (relative error < 1e-6);
+        cost 2 n_pupil n_act^2 flop (16 m: 1.2e11), meant for up to a few thousand actuators.
+        """
+        from .atmosphere import von_karman_covariance
+
+        g = self.geometry
+        step = g.diameter / 2 ** 16
+        table = torch.as_tensor(von_karman_covariance(step * np.arange(int(1.5 * 2 ** 16) + 2), 1.0, L0))
+
+        def cov(r: torch.Tensor) -> torch.Tensor:
+            t = r / step
+            i = t.long()
+            return torch.lerp(table[i], table[i + 1], t - i)
+
+        xy_a = torch.as_tensor(g.actuator_xy, dtype=torch.float64)
+        rc = torch.as_tensor(g.actuator_rc)
+        rows, cols = torch.nonzero(torch.as_tensor(g.pupil), as_tuple=True)
+        ps = g.pixel_scale
+        xy_p = torch.stack([cols, rows], dim=1).double() * ps + (0.5 * ps - g.diameter / 2)
+        h = self.h1d.to("cpu", torch.float64)
+        gram = torch.zeros(g.n_actuators, g.n_actuators, dtype=torch.float64)
+        cross = torch.zeros_like(gram)
+        for start in range(0, len(rows), chunk):
+            sl = slice(start, start + chunk)
+            n_p = h[rc[:, 0]][:, rows[sl]].T * h[rc[:, 1]][:, cols[sl]].T          # [chunk, n_act]
+            s_pa = cov(torch.cdist(xy_p[sl], xy_a))                                 # [chunk, n_act]
+            gram += n_p.T @ n_p
+            cross += n_p.T @ s_pa
+        s_aa = von_karman_covariance(torch.cdist(xy_a, xy_a), 1.0, L0)
+        F = torch.linalg.solve(gram, torch.linalg.solve(s_aa, cross.T).T)       # cross Sigma_aa^{-1} (symmetric)
+        return F.to(self.device, self.dtype)
 
     def interaction_matrix(self, wfs, chunk: int = 128) -> torch.Tensor:
         """M_int [p, n_act]: geometric WFS slopes of each actuator poke, M_int[:, a] = S(N e_a).

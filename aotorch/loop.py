@@ -92,8 +92,9 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
             if len(bad):
                 raise DivergenceError(f"controller {controller.name!r} diverged: non-finite residual at frame "
                                       f"{k_window + int(bad[0])}")
+            scalars = controller.scalars()          # also where the law checks itself for divergence
             if logger is not None:
-                logger.frames(k_window, chunk, window_ms[-1], controller.scalars())
+                logger.frames(k_window, chunk, window_ms[-1], scalars)
             t_window, k_window = time.perf_counter(), k + 1
     _sync(device)
     wall = time.perf_counter() - t_start

@@ -1,6 +1,10 @@
 """The simulated SCAO system: geometry, atmosphere, WFS, DM and noise, as tensors on one device."""
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import tempfile
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -11,6 +15,22 @@ from .config import ConfigError, RunConfig
 from .dm import DeformableMirror
 from .geometry import Geometry, build_geometry
 from .wfs import FriedModel, ShackHartmann
+
+
+def cached_tensor(cache_dir: str | None, prefix: str, key: str, compute) -> torch.Tensor:
+    """compute() once per ``key``: stored as ``<cache_dir>/<prefix>-<sha256(key)>.pt`` (atomic rename)."""
+    if not cache_dir:
+        return compute()
+    path = os.path.join(cache_dir, f"{prefix}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pt")
+    if os.path.exists(path):
+        return torch.load(path, map_location="cpu")
+    value = compute()
+    os.makedirs(cache_dir, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".tmp")
+    os.close(fd)
+    torch.save(value.cpu(), tmp)
+    os.replace(tmp, path)
+    return value
 
 
 @dataclass
@@ -46,8 +66,15 @@ class System:
 
     @cached_property
     def fit_matrix(self) -> torch.Tensor:
-        """F [n_act, n_act]: phase at the actuators -> commands (see DeformableMirror.fit_matrix)."""
-        return self.dm.fit_matrix()
+        """F [n_act, n_act]: phase at the actuators -> commands, by ``dm.fit``: ``interpolate``
+        (DeformableMirror.fit_matrix) or ``minimum_variance`` (DeformableMirror.minimum_variance_fit, cached in
+        ``sim.cache_dir`` under a hash of the geometry, coupling and L0)."""
+        if self.config.sim.dm_fit == "interpolate":
+            return self.dm.fit_matrix()
+        g, L0 = self.geometry, self.config.atmosphere.L0
+        key = json.dumps([1, g.diameter, g.n_subaps, g.pixels_per_subap, g.threshold, self.dm.coupling, L0])
+        return cached_tensor(self.config.sim.cache_dir, "fit", key,
+                             lambda: self.dm.minimum_variance_fit(L0)).to(self.device, self.dtype)
 
     def turbulence_params(self, k: int) -> dict:
         """The turbulence parameters (r0, wind_scale) in force at frame k, as an ideal profiler would report."""

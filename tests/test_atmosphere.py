@@ -21,7 +21,7 @@ import torch
 
 from aotorch.atmosphere import (
     FrozenFlowAtmosphere,
-    _fft_size,
+    fft_size,
     _screen_spectrum,
     piston_removed_variance,
     von_karman_covariance,
@@ -65,7 +65,7 @@ def screens():
 
 @pytest.fixture(scope="module")
 def spectrum():
-    size = _fft_size(2 * N_PUPIL)
+    size = fft_size(2 * N_PUPIL)
     var_main, fx_sub, fy_sub, var_sub = (t.numpy() for t in _screen_spectrum(size, size, DX, R0, L0))
     return size, var_main, fx_sub, fy_sub, var_sub
 

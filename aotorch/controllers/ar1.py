@@ -16,22 +16,9 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from ..atmosphere import von_karman_covariance
+from ..atmosphere import fft_size, von_karman_covariance
 from ..config import number, require
 from ..geometry import Geometry
-
-
-def _smooth_sizes(start: int):
-    """5-smooth integers >= start (FFT-friendly sizes), in increasing order."""
-    n = start
-    while True:
-        k = n
-        for f in (2, 3, 5):
-            while k % f == 0:
-                k //= f
-        if k == 1:
-            yield n
-        n += 1
 
 
 def torus_size(n_side: int, pitch: float, L0: float, r0: float = 1.0) -> tuple[int, np.ndarray]:
@@ -39,12 +26,14 @@ def torus_size(n_side: int, pitch: float, L0: float, r0: float = 1.0) -> tuple[i
     covariance is non-negative (exact minimum-image distances for every actuator pair, no clipping; gives up
     after 4x and clips). Returns (T, eigenvalues lambda [T, T])."""
     need = max(2 * n_side, math.ceil(2.5 * L0 / pitch))
-    for T in _smooth_sizes(need):
+    T = fft_size(need)
+    while True:
         i = np.arange(T)
         i = np.minimum(i, T - i)
         lam = np.fft.fft2(von_karman_covariance(pitch * np.hypot(i[:, None], i[None, :]), r0, L0)).real
         if lam.min() >= -1e-12 * lam.max() or T >= 4 * need:
             return T, lam
+        T = fft_size(T + 1)
 
 
 class VonKarmanSampler:

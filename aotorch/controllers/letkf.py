@@ -25,8 +25,8 @@ class LETKF(ETKF):
 
     Differential pistons (``piston=remove``): slopes inside a domain do not see its mean, so the reassembled
     mean has steps between domains. With E [n_act, B] the domain indicator and G = D E [p, B] (non-zero only on
-    subapertures straddling a boundary), the offsets c = argmin ||D(phi_bar_{k-1} + E c) - y_pol||^2 + eps ||c||^2
-    (eps removes the unobservable global piston) are added to both blocks of the analysed mean: to every member
+    subapertures straddling a boundary), the offsets c = G^+ (y_pol - D phi_bar_{k-1}), the minimum-norm least
+    squares solution (the unobservable global piston gets none), are added to the analysed mean: to every member
     (``piston_in_loop=true``, the ensemble itself is corrected) or only to the mean the command is computed from
     (``piston_in_loop=false``, a post-processing).
 
@@ -61,10 +61,8 @@ class LETKF(ETKF):
         E[torch.arange(n, device=dev), torch.as_tensor(self.dec.domain_of_actuator, device=dev)] = 1.0
         self.E = E
         G = system.fried.apply(E)                                # [p, B]: non-zero on boundary subapertures only
-        gram = G.T @ G
-        eps = 1e-9 * float(gram.diagonal().max())
-        eye = torch.eye(gram.shape[0], device=dev, dtype=dt)
-        self.piston_solve = torch.linalg.solve(gram + eps * eye, G.T)   # [B, p]
+        # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0
+        self.piston_solve = torch.linalg.pinv(G, rtol=1e-10)     # [B, p]
         self.offsets = torch.zeros(n, device=dev, dtype=dt)
 
     @staticmethod
