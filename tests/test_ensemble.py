@@ -488,7 +488,8 @@ def test_piston_post_processing_predicts_like_in_loop_after_one_step(configs, lo
 def piston_runs(configs):
     out = {}
     for piston in ("remove", "none"):
-        letkf = make(configs, "letkf", SYS_8M, piston=piston, members=32)
+        # a = 0.98: a shorter model memory, where unremoved differential pistons grow to ~10x the residual
+        letkf = make(configs, "letkf", SYS_8M, piston=piston, members=32, ar1=0.98)
         out[piston] = run_loop(letkf.system, letkf, 600, seed=0, log_interval=100)
     return out
 
