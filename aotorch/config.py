@@ -186,7 +186,7 @@ class SimConfig:
                    noise_variance=number(wfs, "noise_variance", "wfs", lo=0),
                    dm_coupling=number(dm, "coupling", "dm", lo=0, hi=1, lo_open=True, hi_open=True),
                    wfs_model=choice(wfs, "model", "wfs", ("fried", "gradient")),
-                   dm_fit=choice(dm, "fit", "dm", ("interpolate", "minimum_variance")),
+                   dm_fit=choice({"fit": dm.get("fit") or "interpolate"}, "fit", "dm", ("interpolate", "minimum_variance")),
                    cache_dir=str(sim.get("cache_dir") or "runs/cache"))
 
     @property

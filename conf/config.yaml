@@ -13,7 +13,7 @@ wfs:
 
 dm:
   coupling: 0.3            # influence function value at the neighbouring actuator
-  fit: ${telescope.dm_fit}   # phase at actuators -> commands: interpolate | minimum_variance
+  fit: ${telescope.dm_fit}   # phase at actuators -> commands: interpolate | minimum_variance (null: interpolate)
 
 sim:
   steps: 1000              # frames at 500 Hz (0: build the system, write the geometry keys, exit)

@@ -37,7 +37,7 @@ def load_config(cache_dir: Path, overrides: list[str] = ()):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose(config_name="config",
                       overrides=[f"sim.cache_dir={cache_dir}", "sim.progress=false", *overrides])
-    return parse_config(OmegaConf.to_container(cfg, resolve=False))
+    return parse_config(OmegaConf.to_container(cfg, resolve=True))
 
 
 def pupil_variance(phase: torch.Tensor, pupil: torch.Tensor) -> float:
