@@ -47,6 +47,7 @@ def etkf_weights(
     y: torch.Tensor,
     r_inv: torch.Tensor,
     inflation: float | torch.Tensor = 1.0,
+    validate: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Ensemble-space ETKF weights (Hunt et al. 2007, eqs. 20-24).
 
@@ -71,6 +72,8 @@ def etkf_weights(
         padded rows of HXf and y may hold any value, even non-finite.
     inflation : rho >= 1, a float or a tensor broadcastable to the batch dims;
         the prior covariance is rho X' X'^T / (m - 1).
+    validate : check the values of r_inv and inflation (two host syncs on a GPU); a control loop that
+        checked them once passes False.
 
     Leading batch dims of all arguments broadcast together.
 
@@ -101,9 +104,9 @@ def etkf_weights(
         ]
     )
     # Negated comparisons so that NaN is rejected as well.
-    if not bool((rho >= 1).all()):
+    if validate and not bool((rho >= 1).all()):
         raise ValueError("inflation must be >= 1")
-    if not bool((r_inv >= 0).all()):
+    if validate and not bool((r_inv >= 0).all()):
         raise ValueError("r_inv must be non-negative (0 marks an ignored row)")
 
     observed = r_inv > 0
@@ -129,6 +132,7 @@ def etkf_analysis(
     y: torch.Tensor,
     r_inv: torch.Tensor,
     inflation: float | torch.Tensor = 1.0,
+    validate: bool = True,
 ) -> torch.Tensor:
     """ETKF analysis ensemble (Hunt et al. 2007, eq. 25).
 
@@ -148,6 +152,7 @@ def etkf_analysis(
     y : [..., p] observations.
     r_inv : [..., p] diagonal of R^-1, >= 0 (0 ignores the row).
     inflation : rho >= 1, float or tensor broadcastable to the batch dims.
+    validate : see :func:`etkf_weights`.
 
     Returns
     -------
@@ -162,7 +167,7 @@ def etkf_analysis(
         )
     if Xf.dtype != HXf.dtype:
         raise ValueError(f"Xf dtype {Xf.dtype} does not match HXf dtype {HXf.dtype}")
-    w, W = etkf_weights(HXf, y, r_inv, inflation)
+    w, W = etkf_weights(HXf, y, r_inv, inflation, validate)
     _batch_shape([("HXf, y, r_inv, inflation", W.shape[:-2]), ("Xf", Xf.shape[:-2])])
     xm = Xf.mean(dim=-1, keepdim=True)
     return xm + (Xf - xm) @ (w[..., :, None] + W)

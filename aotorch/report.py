@@ -27,9 +27,16 @@ def load(paths: list[str]) -> list[dict]:
 
 
 def with_loss(rows: list[dict], reference: str) -> list[dict]:
-    """Add ``loss_vs_<reference>`` = (E_ref - E) / E_ref for runs sharing telescope, noise and seed."""
-    refs = {(r["telescope"], r.get("noise_variance"), r["seed"]): r["coherent_energy"]
-            for r in rows if r["controller"] == reference and "coherent_energy" in r}
+    """Add ``loss_vs_<reference>`` = (E_ref - E) / E_ref for runs sharing telescope, noise and seed, where
+    exactly one reference run has that key (a sweep of the reference itself gets no loss column)."""
+    refs, seen = {}, set()
+    for r in rows:
+        if r["controller"] == reference and "coherent_energy" in r:
+            key = (r["telescope"], r.get("noise_variance"), r["seed"])
+            if key in refs:
+                seen.add(key)
+            refs[key] = r["coherent_energy"]
+    refs = {k: v for k, v in refs.items() if k not in seen}
     for r in rows:
         e_ref = refs.get((r["telescope"], r.get("noise_variance"), r["seed"]))
         if e_ref and "coherent_energy" in r:

@@ -17,20 +17,22 @@ from .geometry import Geometry, build_geometry
 from .wfs import FriedModel, ShackHartmann
 
 
-def cached_tensor(cache_dir: str | None, prefix: str, key: str, compute) -> torch.Tensor:
-    """compute() once per ``key``: stored as ``<cache_dir>/<prefix>-<sha256(key)>.pt`` (atomic rename)."""
+def cached(cache_dir: str | None, prefix: str, key: str, compute):
+    """compute() once per ``key`` (any torch.save-able value): kept as ``<cache_dir>/<prefix>-<sha256(key)>.pt``,
+    written to a temporary file then renamed, so concurrent sweep jobs never read half a file.
+    Returns (value, hit)."""
     if not cache_dir:
-        return compute()
+        return compute(), False
     path = os.path.join(cache_dir, f"{prefix}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pt")
     if os.path.exists(path):
-        return torch.load(path, map_location="cpu")
+        return torch.load(path, map_location="cpu"), True
     value = compute()
     os.makedirs(cache_dir, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".tmp")
     os.close(fd)
-    torch.save(value.cpu(), tmp)
+    torch.save(value, tmp)
     os.replace(tmp, path)
-    return value
+    return value, False
 
 
 @dataclass
@@ -73,8 +75,8 @@ class System:
             return self.dm.fit_matrix()
         g, L0 = self.geometry, self.config.atmosphere.L0
         key = json.dumps([1, g.diameter, g.n_subaps, g.pixels_per_subap, g.threshold, self.dm.coupling, L0])
-        return cached_tensor(self.config.sim.cache_dir, "fit", key,
-                             lambda: self.dm.minimum_variance_fit(L0)).to(self.device, self.dtype)
+        fit, _ = cached(self.config.sim.cache_dir, "fit", key, lambda: self.dm.minimum_variance_fit(L0).cpu())
+        return fit.to(self.device, self.dtype)
 
     def turbulence_params(self, k: int) -> dict:
         """The turbulence parameters (r0, wind_scale) in force at frame k, as an ideal profiler would report."""

@@ -98,7 +98,7 @@ class ETKF(Controller):
 
     def update(self, rows: torch.Tensor, HX: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """ETKF transform of ``rows`` [r, m] (x, or its observed block phi_{k-1}) with HX [p, m], y [p]."""
-        return etkf_analysis(rows, HX, y, self.r_inv, self.inflation)
+        return etkf_analysis(rows, HX, y, self.r_inv, self.inflation, validate=False)
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act

@@ -1,16 +1,14 @@
 """The stationary Kalman filter (KF): the optimal reference for the AR1 model of :mod:`.ar1`."""
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import tempfile
 import time
 
 import torch
 
 from ..config import choice, number, reject_unknown
 from ..linalg import RiccatiError, solve_filter_dare
+from ..system import cached
 from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
 from .base import Controller, PseudoOpenLoop
 
@@ -82,33 +80,22 @@ class KalmanFilter(Controller):
         self.pol = PseudoOpenLoop(system)
         self.reset()
 
-    def _cache_key(self, a: float, scale: float) -> str:
-        g = self.system.geometry
-        blob = json.dumps({"v": CACHE_VERSION, "D": g.diameter, "ns": g.n_subaps, "thr": g.threshold,
-                           "r0": self.r0_model, "L0": self.sampler.L0, "T": self.sampler.T, "a": a,
-                           "scale": scale, "r": self.r_var, "tol": self.tol}, sort_keys=True)
-        return hashlib.sha256(blob.encode()).hexdigest()[:20]
-
     def _solve(self, a: float, scale: float) -> tuple[torch.Tensor, float, int, bool]:
         """P for (a, Sigma_phi scale), from the cache when possible. Returns (P, solve_s, iterations, hit)."""
-        path = None
-        if self.cache_dir:
-            path = os.path.join(self.cache_dir, f"kf-{self._cache_key(a, scale)}.pt")
-            if os.path.exists(path):
-                blob = torch.load(path, map_location="cpu")
-                return blob["P"], blob["riccati_s"], blob["iterations"], True
-        D = self.D.to("cpu", torch.float64)
-        Q = (1 - a ** 2) * scale * self.sampler.covariance
-        t0 = time.perf_counter()
-        P, iterations = reduced_riccati(a, D, Q, self.r_var, self.tol, self.max_iter)
-        solve_s = time.perf_counter() - t0
-        if path:
-            os.makedirs(self.cache_dir, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=self.cache_dir, suffix=".tmp")
-            os.close(fd)
-            torch.save({"P": P, "riccati_s": solve_s, "iterations": iterations}, tmp)
-            os.replace(tmp, path)
-        return P, solve_s, iterations, False
+        g = self.system.geometry
+        key = json.dumps({"v": CACHE_VERSION, "D": g.diameter, "ns": g.n_subaps, "thr": g.threshold,
+                          "r0": self.r0_model, "L0": self.sampler.L0, "T": self.sampler.T, "a": a,
+                          "scale": scale, "r": self.r_var, "tol": self.tol}, sort_keys=True)
+
+        def compute() -> dict:
+            Q = (1 - a ** 2) * scale * self.sampler.covariance
+            t0 = time.perf_counter()
+            P, iterations = reduced_riccati(a, self.D.to("cpu", torch.float64), Q, self.r_var, self.tol,
+                                            self.max_iter)
+            return {"P": P, "riccati_s": time.perf_counter() - t0, "iterations": iterations}
+
+        blob, hit = cached(self.cache_dir, "kf", key, compute)
+        return blob["P"], blob["riccati_s"], blob["iterations"], hit
 
     def _set_gain(self, a: float, scale: float) -> None:
         P, self.riccati_s, self.riccati_iterations, self.cache_hit = self._solve(a, scale)

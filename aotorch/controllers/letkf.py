@@ -91,7 +91,7 @@ class LETKF(ETKF):
         Xl = torch.cat([rows, rows.new_zeros(1, m)])[idx]                      # [B, r_max, m]
         HXl = torch.cat([HX, HX.new_zeros(1, m)])[self.obs_idx]                # [B, p_max, m]
         yl = torch.cat([y, y.new_zeros(1)])[self.obs_idx]                      # [B, p_max]
-        Xa_l = etkf_analysis(Xl, HXl, yl, self.r_inv_local, self.inflation)
+        Xa_l = etkf_analysis(Xl, HXl, yl, self.r_inv_local, self.inflation, validate=False)
         out = torch.empty_like(rows)
         out[dst] = Xa_l.reshape(-1, m)[src]
         if self.piston == "remove":
