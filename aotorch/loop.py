@@ -49,7 +49,9 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     atm, pupil = system.atmosphere, system.pupil
     atm.reset()
     controller.reset()
-    gen = torch.Generator(device=device)
+    # WFS noise is drawn on the host, one block per log window, so that a run with the same seed sees the same
+    # noise on every device (a KF run on CUDA then equals the CPU run to rounding).
+    gen = torch.Generator()
     gen.manual_seed(seed + 1_000_003)
     noise_std = math.sqrt(system.noise_variance)
     p = system.geometry.n_slopes
@@ -76,7 +78,10 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
         residual = phi - system.dm.surface(u_prev)
         sigma2[k] = residual_variance(residual, pupil)
         open_loop[k] = residual_variance(phi, pupil)
-        y = s_prev + noise_std * torch.randn(p, generator=gen, device=device, dtype=dtype)
+        if k % log_interval == 0:
+            block = torch.randn(min(log_interval, steps - k), p, generator=gen, dtype=torch.float64)
+            noise = (noise_std * block).to(device=device, dtype=dtype)
+        y = s_prev + noise[k % log_interval]
         s_prev = system.wfs.slopes(residual)
         u_prev = controller.step(y)
         if logger is not None and (k + 2) % log_interval == 0:
