@@ -657,8 +657,8 @@ def lg_run(configs):
     etkf = make(configs, "etkf", members=LG_MEMBERS)
     kf = make(configs, "kf")
     system = etkf.system
-    a = 0.98
-    assert etkf.a == kf.a == a
+    a = kf.a                      # the configured default; the data below are drawn with it
+    assert etkf.a == a
     n = system.geometry.n_actuators
     Sigma = etkf.sampler.covariance.numpy()
     L = torch.as_tensor(np.linalg.cholesky(Sigma))
