@@ -49,7 +49,8 @@ class KalmanFilter(Controller):
 
         x_{k+1|k} = A1 x_{k|k-1} + A1 H (y_pol_k - [0 D] x_{k|k-1}),   u_k = F phi_{k+1|k},
 
-    F = M_a^{-1} the interpolating DM fit (DeformableMirror.fit_matrix). Per step only matrix-vector work.
+    F = System.fit_matrix (``dm.fit``: the minimum-variance or the interpolating DM fit of the phase at the
+    actuators), shared with the ensemble laws. Per step only matrix-vector work.
     The gain is cached on disk (``sim.cache_dir``) under a hash of everything it depends on.
 
     Config: ``ar1`` (a), ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),

@@ -21,7 +21,9 @@ class LETKF(ETKF):
         Xa_l = etkf_analysis(Xl, HXl, yl, r_inv_l, rho)     (one batched eigh of [B, m, m]),
 
     then the estimation-domain rows are scattered back (each actuator belongs to exactly one domain). Padded
-    state rows are zero and padded observations have r_inv = 0, so padding changes nothing.
+    state rows are zero and padded observations have r_inv = 0, so padding changes nothing. With the ETKF's
+    noise localisation (default) the rows transformed are the domain's phi_{k-1} block (n_max / 2 rows) and
+    phi_k^a = a phi_{k-1}^a + V follows (see :class:`ETKF`); otherwise both blocks (n_max rows).
 
     Differential pistons (``piston=remove``): slopes inside a domain do not see its mean, so the reassembled
     mean has steps between domains. With E [n_act, B] the domain indicator and G = D E [p, B] (non-zero only on
@@ -31,7 +33,7 @@ class LETKF(ETKF):
     (``piston_in_loop=false``, a post-processing).
 
     Optional ``taper`` (subapertures): r_inv_l *= exp(-dist^2 / (2 taper^2)), dist from the domain centre to the
-    subaperture centre beyond the domain's own half-width (the Gaspari-Cohn-like localisation of Hunt 2007).
+    subaperture centre beyond the domain's own half-width (observation localisation, Hunt et al. 2007 sec. 2.3).
     """
 
     name = "letkf"
