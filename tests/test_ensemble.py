@@ -798,3 +798,15 @@ def test_letkf_update_cuda_equals_cpu(configs, blocks):
     out_cpu = cpu.update(rows, HX, y)
     out_gpu = gpu.update(rows.cuda(), HX.cuda(), y.cuda()).cpu()
     torch.testing.assert_close(out_gpu, out_cpu, rtol=0, atol=1e-8)
+
+
+def test_letkf_float32_closed_loop_stays_stable(tmp_path):
+    """float32 end to end: the piston least squares must not invert the global-piston null space."""
+    from aotorch.config import compose as compose_run, parse_config
+    from aotorch.controllers import build_controller
+    from aotorch.system import build_system
+    cfg = parse_config(compose_run(["controller=letkf", "controller.members=32", "sim.dtype=float32",
+                                "sim.steps=300", "sim.burn_in=100", f"sim.cache_dir={tmp_path}"]))
+    system = build_system(cfg)
+    result = run_loop(system, build_controller(system, cfg.controller), 300, log_interval=50)
+    assert float(result.sigma2[100:].double().mean()) < 1.0

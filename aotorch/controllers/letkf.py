@@ -63,8 +63,9 @@ class LETKF(ETKF):
         E[torch.arange(n, device=dev), torch.as_tensor(self.dec.domain_of_actuator, device=dev)] = 1.0
         self.E = E
         G = system.fried.apply(E)                                # [p, B]: non-zero on boundary subapertures only
-        # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0
-        self.piston_solve = torch.linalg.pinv(G, rtol=1e-10)     # [B, p]
+        # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0. Computed in
+        # float64: in float32 the null singular value (~1e-7) would pass the cut and invert into a huge piston.
+        self.piston_solve = torch.linalg.pinv(G.double(), rtol=1e-10).to(dt)     # [B, p]
         self.offsets = torch.zeros(n, device=dev, dtype=dt)
 
     @staticmethod
