@@ -96,7 +96,8 @@ class ChangeConfig:
         p = "atmosphere.change"
         reject_unknown(cfg, p, [f.name for f in fields(cls)])
         r0 = None if cfg.get("r0") is None else number(cfg, "r0", p, lo=0, lo_open=True)
-        ws = None if cfg.get("wind_scale") is None else number(cfg, "wind_scale", p, lo=0)
+        # > 0: the AR1 laws follow the wind as a -> a^wind_scale, which must stay below 1
+        ws = None if cfg.get("wind_scale") is None else number(cfg, "wind_scale", p, lo=0, hi=100, lo_open=True)
         require(r0 is not None or ws is not None, p, "sets neither r0 nor wind_scale")
         return cls(at_step=number(cfg, "at_step", p, int, lo=0), r0=r0, wind_scale=ws,
                    ramp_steps=0 if cfg.get("ramp_steps") is None else number(cfg, "ramp_steps", p, int, lo=0))
@@ -136,6 +137,8 @@ class AtmosphereConfig:
         require(all(v >= 0 for v in lists["fractions"]) and abs(sum(lists["fractions"]) - 1) < 1e-6,
                 f"{p}.fractions", f"must be >= 0 and sum to 1, got {list(lists['fractions'])}")
         change = cfg.get("change")
+        require(change is None or isinstance(change, Mapping), f"{p}.change",
+                f"must be null or a mapping {{at_step, r0, wind_scale, ramp_steps}}, got {change!r}")
         return cls(name=str(cfg.get("name", "custom")),
                    r0=number(cfg, "r0", p, lo=0, lo_open=True),
                    L0=number(cfg, "L0", p, lo=0, lo_open=True),
@@ -229,7 +232,11 @@ def parse_config(cfg: Mapping[str, Any]) -> RunConfig:
         require(isinstance(cfg.get(group), Mapping), group, "config group is missing")
     controller = dict(cfg["controller"])
     require(isinstance(controller.get("name"), str), "controller.name", "is required")
-    return RunConfig(telescope=TelescopeConfig.parse(cfg["telescope"]),
-                     atmosphere=AtmosphereConfig.parse(cfg["atmosphere"]),
-                     sim=SimConfig.parse(cfg["sim"], cfg["wfs"], cfg["dm"]),
-                     controller=controller)
+    run = RunConfig(telescope=TelescopeConfig.parse(cfg["telescope"]),
+                    atmosphere=AtmosphereConfig.parse(cfg["atmosphere"]),
+                    sim=SimConfig.parse(cfg["sim"], cfg["wfs"], cfg["dm"]),
+                    controller=controller)
+    change = run.atmosphere.change
+    require(change is None or run.sim.steps == 0 or change.at_step < run.sim.steps, "atmosphere.change.at_step",
+            f"must be smaller than sim.steps ({run.sim.steps}), got {change.at_step if change else None}")
+    return run

@@ -30,8 +30,7 @@ class DeformableMirror:
         x_act = (torch.arange(ns + 1, device=device, dtype=dtype) - ns / 2) * d
         x_pix = (torch.arange(n_pix, device=device, dtype=dtype) + 0.5 - n_pix / 2) * geometry.pixel_scale
         self.h1d = torch.exp(math.log(coupling) * ((x_pix[None, :] - x_act[:, None]) / d) ** 2)  # [ns+1, n_pix]
-        rc = torch.as_tensor(geometry.actuator_rc, device=device)
-        self._flat = rc[:, 0] * (ns + 1) + rc[:, 1]
+        self._flat = torch.as_tensor(geometry.actuator_flat, device=device)
         self.device, self.dtype = torch.device(device), dtype
 
     def surface(self, u: torch.Tensor) -> torch.Tensor:
@@ -54,7 +53,7 @@ class DeformableMirror:
 
         The control laws estimate the phase only at the actuator positions; u = F phi makes the DM surface
         equal phi there (N u)(x_a) = phi_a, and the Gaussian influence functions interpolate in between.
-        M_a is symmetric positive definite (diagonally dominant for c = 0.3), so F is well conditioned.
+        M_a is symmetric positive definite (condition number about 15 for c = 0.3), so F is well conditioned.
         """
         m = self.influence_at_actuators()
         return torch.cholesky_inverse(torch.linalg.cholesky(m))

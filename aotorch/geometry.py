@@ -88,6 +88,12 @@ class Geometry:
         return np.stack([rc[:, 1], rc[:, 0]], axis=1) * self.pitch - self.diameter / 2
 
     @property
+    def actuator_flat(self) -> np.ndarray:
+        """[n_actuators] index of each valid actuator in the flattened (n_subaps+1)^2 actuator grid."""
+        rc = self.actuator_rc
+        return rc[:, 0] * (self.n_subaps + 1) + rc[:, 1]
+
+    @property
     def actuator_index_grid(self) -> np.ndarray:
         """[n_subaps+1, n_subaps+1] int: index of the valid actuator at each corner, -1 where none."""
         grid = -np.ones(self.valid_actuators.shape, dtype=np.int64)
@@ -132,13 +138,13 @@ class Decomposition:
         domain_of_actuator: [n_act] domain index of each valid actuator (each actuator in exactly one domain).
         actuators: per domain, the sorted valid-actuator indices.
         subaps: per domain, the sorted valid-subaperture indices of its observation region.
-        centres: [B, 2] (row, col) centre of each domain on the actuator grid.
+        boxes: [B, 2, 2] (row, col) of the lowest and highest actuator of each domain (its bounding box).
     """
 
     domain_of_actuator: np.ndarray
     actuators: tuple
     subaps: tuple
-    centres: np.ndarray
+    boxes: np.ndarray
 
     @property
     def n_domains(self) -> int:
@@ -211,7 +217,7 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
     ns = geometry.n_subaps
     sub_index = -np.ones((ns, ns), dtype=np.int64)
     sub_index[geometry.valid_subaps] = np.arange(geometry.n_valid_subaps)
-    actuators, subaps, centres = [], [], []
+    actuators, subaps, boxes = [], [], []
     for b in range(len(ids)):
         acts = np.flatnonzero(domain_of_actuator == b)
         on = np.zeros((na, na), dtype=bool)
@@ -220,8 +226,8 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
         region = _dilate(touch, margin) & geometry.valid_subaps
         actuators.append(acts)
         subaps.append(np.sort(sub_index[region]))
-        centres.append(rc[acts].mean(axis=0))
-    return Decomposition(domain_of_actuator, tuple(actuators), tuple(subaps), np.array(centres))
+        boxes.append([rc[acts].min(axis=0), rc[acts].max(axis=0)])
+    return Decomposition(domain_of_actuator, tuple(actuators), tuple(subaps), np.array(boxes, dtype=float))
 
 
 def _block_sizes(n: int, blocks: int) -> np.ndarray:

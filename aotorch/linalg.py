@@ -94,7 +94,13 @@ def etkf_weights(
             raise ValueError(f"{name} must be [..., p] with p={p}, got shape {tuple(t.shape)}")
         if t.dtype != HXf.dtype:
             raise ValueError(f"{name} dtype {t.dtype} does not match HXf dtype {HXf.dtype}")
-    rho = torch.as_tensor(inflation, dtype=HXf.dtype, device=HXf.device)
+    if isinstance(inflation, (int, float)):
+        # a Python number stays on the host: no per-call host-to-device copy (a sync on a GPU)
+        rho = torch.tensor(float(inflation), dtype=torch.float64)
+        prior = (m - 1) / float(inflation)
+    else:
+        rho = torch.as_tensor(inflation, dtype=HXf.dtype, device=HXf.device)
+        prior = None
     _batch_shape(
         [
             ("HXf", HXf.shape[:-2]),
@@ -118,7 +124,7 @@ def etkf_weights(
 
     k = m - 1
     eye = torch.eye(m, dtype=HXf.dtype, device=HXf.device)
-    A = C @ Yp + (k / rho)[..., None, None] * eye
+    A = C @ Yp + (prior if prior is not None else (k / rho)[..., None, None]) * eye
     d, V = torch.linalg.eigh(0.5 * (A + A.mT))
 
     w = V @ ((V.mT @ (C @ innovation[..., None])) / d[..., None])

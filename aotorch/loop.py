@@ -46,7 +46,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     where a non-finite residual raises DivergenceError naming the first bad frame.
     """
     device, dtype = system.device, system.dtype
-    atm, pupil = system.atmosphere, system.pupil
+    atm, pupil = system.atmosphere, system.pupil_index
     atm.reset()
     controller.reset()
     # WFS noise is drawn on the host, one block per log window, so that a run with the same seed sees the same
@@ -59,7 +59,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     open_loop = torch.empty(steps, device=device, dtype=dtype)
     s_prev = torch.zeros(p, device=device, dtype=dtype)
     u_prev = controller.zeros_command()
-    params = system.turbulence_params(0)
+    params = {"r0": system.config.atmosphere.r0, "wind_scale": 1.0}    # what the laws were built for
     window_ms = []
     _sync(device)
     t_start = t_window = time.perf_counter()
@@ -87,7 +87,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
         if logger is not None and (k + 2) % log_interval == 0:
             pending = controller.prediction()
         if image_interval and logger is not None and k % image_interval == 0:
-            logger.image(k, residual, pupil)
+            logger.image(k, residual, system.pupil)
         if (k + 1) % log_interval == 0 or k == steps - 1:
             _sync(device)
             now = time.perf_counter()

@@ -7,10 +7,12 @@ import torch
 def residual_variance(phase: torch.Tensor, pupil: torch.Tensor) -> torch.Tensor:
     """Piston-removed phase variance over the pupil pixels, sigma^2 = <(phi - <phi>_P)^2>_P (rad^2).
 
-    phase [..., n_pix, n_pix], pupil [n_pix, n_pix] bool -> [...].
+    phase [..., n_pix, n_pix]; pupil: [n_pix, n_pix] bool mask, or (no host sync on a GPU) the [n_pupil]
+    flat indices of the pupil pixels -> [...].
     """
-    v = phase[..., pupil]
-    return v.var(dim=-1, unbiased=False)
+    if pupil.dtype == torch.bool:
+        pupil = pupil.flatten().nonzero().squeeze(1)
+    return phase.flatten(-2)[..., pupil].var(dim=-1, unbiased=False)
 
 
 def coherent_energy(sigma2: torch.Tensor) -> torch.Tensor:

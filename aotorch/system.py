@@ -8,6 +8,7 @@ import tempfile
 from dataclasses import dataclass
 from functools import cached_property
 
+import numpy as np
 import torch
 
 from .atmosphere import FrozenFlowAtmosphere
@@ -55,7 +56,13 @@ class System:
 
     @cached_property
     def pupil(self) -> torch.Tensor:
+        """[n_pix, n_pix] bool pupil mask on the device."""
         return torch.as_tensor(self.geometry.pupil, device=self.device)
+
+    @cached_property
+    def pupil_index(self) -> torch.Tensor:
+        """[n_pupil] flat indices of the pupil pixels (integer indexing needs no host sync on a GPU)."""
+        return torch.as_tensor(np.flatnonzero(self.geometry.pupil), device=self.device)
 
     @cached_property
     def interaction_matrix(self) -> torch.Tensor:

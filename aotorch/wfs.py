@@ -30,8 +30,7 @@ def corner_phase(phase: torch.Tensor, geometry: Geometry) -> torch.Tensor:
 
 def actuator_phase(phase: torch.Tensor, geometry: Geometry) -> torch.Tensor:
     """The true phase at the valid actuator positions, [..., n_pix, n_pix] -> [..., n_act] (corner values)."""
-    rc = torch.as_tensor(geometry.actuator_rc, device=phase.device)
-    return corner_phase(phase, geometry).flatten(-2)[..., rc[:, 0] * (geometry.n_subaps + 1) + rc[:, 1]]
+    return corner_phase(phase, geometry).flatten(-2)[..., torch.as_tensor(geometry.actuator_flat, device=phase.device)]
 
 
 def _extrapolate_border(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -70,15 +69,14 @@ class ShackHartmann:
         pair_x = pup[..., 1:] * pup[..., :-1]            # [ns, q, ns, q-1]
         pair_y = pup[:, 1:] * pup[:, :-1]                # [ns, q-1, ns, q]
         valid = torch.as_tensor(geometry.valid_subaps, device=device)
-        self._valid = valid
         count_x = pair_x.sum(dim=(1, 3))
         count_y = pair_y.sum(dim=(1, 3))
         if bool(((count_x == 0) | (count_y == 0))[valid].any()):
             raise ValueError("telescope.transmission_threshold: a valid subaperture has no illuminated pixel pair")
         self._wx = pair_x * (q / count_x.clamp(min=1))[:, None, :, None]
         self._wy = pair_y * (q / count_y.clamp(min=1))[:, None, :, None]
-        rc = torch.as_tensor(geometry.actuator_rc, device=device)
-        self._act_flat = rc[:, 0] * (ns + 1) + rc[:, 1]
+        self._act_flat = torch.as_tensor(geometry.actuator_flat, device=device)
+        self._valid_flat = torch.as_tensor(np.flatnonzero(geometry.valid_subaps), device=device)
 
     def slopes(self, phase: torch.Tensor) -> torch.Tensor:
         """Slopes of ``phase`` [..., n_pix, n_pix] -> [..., p] (rad across each subaperture)."""
@@ -90,7 +88,7 @@ class ShackHartmann:
         ph = phase.reshape(*phase.shape[:-2], ns, q, ns, q)
         sx = ((ph[..., 1:] - ph[..., :-1]) * self._wx).sum(dim=(-3, -1))
         sy = ((ph[..., 1:, :, :] - ph[..., :-1, :, :]) * self._wy).sum(dim=(-3, -1))
-        return torch.cat([sx[..., self._valid], sy[..., self._valid]], dim=-1)
+        return torch.cat([sx.flatten(-2)[..., self._valid_flat], sy.flatten(-2)[..., self._valid_flat]], dim=-1)
 
 
 class FriedModel:

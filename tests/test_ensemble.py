@@ -204,7 +204,8 @@ def test_decomposition_presets(preset, margin, n_domains, n_max, p_max):
     for b, acts in enumerate(dec.actuators):
         assert len(acts) > 0 and np.all(np.diff(acts) > 0)
         assert np.all(dec.domain_of_actuator[acts] == b)
-        assert np.allclose(dec.centres[b], g.actuator_rc[acts].mean(axis=0))
+        rc = g.actuator_rc[acts]
+        assert np.array_equal(dec.boxes[b], np.stack([rc.min(axis=0), rc.max(axis=0)]))
     # observation regions: exactly the docstring's definition, containing every valid subaperture touching it
     valid_index = -np.ones((g.n_subaps, g.n_subaps), dtype=np.int64)
     valid_index[g.valid_subaps] = np.arange(g.n_valid_subaps)

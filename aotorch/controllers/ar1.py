@@ -45,7 +45,7 @@ class VonKarmanSampler:
     to 0 and :attr:`covariance` is then the clipped embedding's covariance, computed exactly, never B_VK silently.
 
     Cost per draw of m members: m T^2 / 2 normal draws and ceil(m/2) complex FFTs of T x T, about
-    2.5 m T^2 log2(T^2) flop (40 m, T = 180, m = 197: 0.2 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a
+    2.5 m T^2 log2(T^2) flop (40 m, T = 162, m = 197: 0.2 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a
     dense Cholesky factor.
     ``method="cholesky"`` draws L xi with L the Cholesky factor of :attr:`covariance` (same law, cheaper for
     small pupils: the FFT's cost is dominated by drawing T^2 normals per two members); ``auto`` takes Cholesky up

@@ -30,8 +30,8 @@ class ETKF(Controller):
     observed block, applies it to phi_{k-1}, and sets phi_k^a = a T(phi_{k-1}) + V_{k-1}: the sampled,
     spurious cross-covariance between V_{k-1} and the slopes is replaced by its true value 0 (a Schur
     localisation in time). With ``false`` the transform is applied to the whole x (the textbook augmented
-    update), whose spurious V-slope correlations make the mean error grow exponentially when m is small
-    (measured: diverges at 8 m with m = 64, see the README).
+    update), whose spurious V-slope correlations degrade small ensembles (8 m, m = 64, a = 0.995: 1.72 rad^2
+    instead of 0.61) and make the mean error grow exponentially at a = 0.98 (see the README).
 
     Config: ``members`` m >= 2, ``ar1`` a, ``inflation`` rho >= 1, ``model_noise`` (rad^2 added to R),
     ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see VonKarmanSampler). Divergence is checked at each log

@@ -7,7 +7,7 @@ import time
 import torch
 
 from ..config import choice, number, reject_unknown
-from ..linalg import RiccatiError, solve_filter_dare
+from ..linalg import RiccatiError, kalman_gain, solve_filter_dare
 from ..system import cached
 from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
 from .base import Controller, PseudoOpenLoop
@@ -38,8 +38,7 @@ def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, to
 
 def augmented_gain(P: torch.Tensor, a: float, D: torch.Tensor, r_var: float) -> torch.Tensor:
     """H = Sigma C^T (C Sigma C^T + R)^{-1} = [a K; K], K = P D^T (D P D^T + R)^{-1}   [2 n_act, p]."""
-    S = D @ P @ D.T + r_var * torch.eye(D.shape[0], device=D.device, dtype=D.dtype)
-    K = torch.linalg.solve(S, D @ P).T                     # S symmetric: (S^{-1} D P)^T = P D^T S^{-1}
+    K = kalman_gain(P, D, r_var * torch.eye(D.shape[0], device=D.device, dtype=D.dtype))
     return torch.cat([a * K, K], dim=0)
 
 
@@ -55,23 +54,26 @@ class KalmanFilter(Controller):
 
     Config: ``ar1`` (a), ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),
     ``mode`` (``stale``: keep the initial gain when the turbulence changes; ``retune``: re-solve the Riccati
-    equation for the new r0 / wind), ``tol``, ``max_iter`` of the doubling solver.
+    equation for the new r0 / wind, see :meth:`turbulence_changed`), ``retune_tolerance``, ``tol``, ``max_iter``
+    of the doubling solver.
     """
 
     name = "kf"
 
     def __init__(self, system, cfg, *, seed=0, cache_dir=None):
         super().__init__(system, cfg)
-        reject_unknown(cfg, "controller", ["name", "ar1", "model_noise", "mode", "tol", "max_iter"])
+        reject_unknown(cfg, "controller", ["name", "ar1", "model_noise", "mode", "retune_tolerance", "tol", "max_iter"])
         self.a0 = self.a = parse_ar1(cfg)
         self.model_noise = number(cfg, "model_noise", "controller", lo=0)
         self.mode = choice(cfg, "mode", "controller", ("stale", "retune"))
+        self.retune_tolerance = number({"retune_tolerance": 0.02, **cfg}, "retune_tolerance", "controller", lo=0)
         self.tol = number(cfg, "tol", "controller", lo=0, lo_open=True)
         self.max_iter = number(cfg, "max_iter", "controller", int, lo=1)
         self.cache_dir = cache_dir
         atm = system.config.atmosphere
         self.r0_model = atm.r0
-        self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, "cpu", torch.float64)
+        # the KF only needs the sampler's covariance (so that it shares Sigma_phi with the ensembles)
+        self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, "cpu", torch.float64, "fft")
         self.D = system.fried.dense()
         self.fit = system.fit_matrix
         self.r_var = system.noise_variance + self.model_noise
@@ -103,6 +105,7 @@ class KalmanFilter(Controller):
         dev, dt = self.system.device, self.system.dtype
         self.P = P.to(dev, dt)
         H = augmented_gain(P, a, self.D.to("cpu", torch.float64), self.r_var)
+        self.scale = scale
         n = self.n_act
         # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
         self.A1H = torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt)
@@ -128,11 +131,18 @@ class KalmanFilter(Controller):
         return self.x[: self.n_act]
 
     def turbulence_changed(self, params) -> None:
-        if self.mode == "retune":
-            t0 = time.perf_counter()
-            self._set_gain(*scaled_model(self.a0, self.r0_model, params))
-            self.retunes += 1
-            self.retune_s += time.perf_counter() - t0
+        """``retune``: re-solve when Sigma_phi's scale or the decorrelation 1 - a moved by more than
+        ``retune_tolerance`` (relative) since the last solve, so a ramp costs a few solves, not one per frame."""
+        if self.mode != "retune":
+            return
+        a, scale = scaled_model(self.a0, self.r0_model, params)
+        tol = self.retune_tolerance
+        if abs(scale / self.scale - 1) <= tol and abs((1 - a) / (1 - self.a) - 1) <= tol:
+            return
+        t0 = time.perf_counter()
+        self._set_gain(a, scale)
+        self.retunes += 1
+        self.retune_s += time.perf_counter() - t0
 
     def scalars(self) -> dict:
         return {"innovation_rms": self.innovation_rms}

@@ -32,8 +32,8 @@ class LETKF(ETKF):
     (``piston_in_loop=true``, the ensemble itself is corrected) or only to the mean the command is computed from
     (``piston_in_loop=false``, a post-processing).
 
-    Optional ``taper`` (subapertures): r_inv_l *= exp(-dist^2 / (2 taper^2)), dist from the domain centre to the
-    subaperture centre beyond the domain's own half-width (observation localisation, Hunt et al. 2007 sec. 2.3).
+    Optional ``taper`` (subapertures): r_inv_l *= exp(-dist^2 / (2 taper^2)), dist the Chebyshev distance from
+    the bounding box of the subapertures touching the domain to the subaperture centre (observation localisation, Hunt et al. 2007 sec. 2.3).
     """
 
     name = "letkf"
@@ -82,9 +82,10 @@ class LETKF(ETKF):
         g = self.system.geometry
         rc = torch.as_tensor(g.subap_rc, device=dev, dtype=dt) + 0.5      # subap centres on the actuator grid
         rc = torch.cat([rc, rc, rc.new_zeros(1, 2)])[self.obs_idx]         # [B, p_max, 2]
-        centre = torch.as_tensor(self.dec.centres, device=dev, dtype=dt)[:, None, :]
-        half = torch.as_tensor([0.5 * (len(a) ** 0.5) for a in self.dec.actuators], device=dev, dtype=dt)
-        dist = ((rc - centre).abs().amax(dim=-1) - half[:, None]).clamp(min=0)
+        box = torch.as_tensor(self.dec.boxes, device=dev, dtype=dt)                # [B, 2 (lo, hi), 2]
+        # the box of the subapertures touching the domain: actuator box grown by half a subaperture
+        centre, half = box.mean(dim=1)[:, None, :], (0.5 * (box[:, 1] - box[:, 0]) + 0.5)[:, None, :]
+        dist = ((rc - centre).abs() - half).clamp(min=0).amax(dim=-1)    # Chebyshev distance beyond that box
         return torch.exp(-0.5 * (dist / self.taper) ** 2)
 
     def update(self, rows: torch.Tensor, HX: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -2,5 +2,6 @@ name: kf
 ar1: 0.995                 # AR1 coefficient a of the turbulence model, in (0, 1); chosen by the 8 m sweep (README)
 model_noise: 0.0           # rad^2 added to the slope-noise variance in R (aliasing / fitting model error)
 mode: stale                # non-stationary turbulence: stale (keep the first gain) | retune (re-solve)
+retune_tolerance: 0.02     # retune: re-solve once r0^(-5/3) or 1 - a moved by more than this (relative)
 tol: 1.0e-10               # relative convergence of the doubling Riccati solver
 max_iter: 60
