@@ -9,7 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .config import ConfigError
 from .linalg import RiccatiError
-from .loop import DivergenceError
+from .controllers.base import DivergenceError
 from .run import run_experiment
 
 
