@@ -68,7 +68,7 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, w
     HX = system.fried.apply(X[n:])
     analysis_ms = _time(lambda: ctrl.update(X[n:], HX, y), system.device, warmup, repeats)
     if law == "letkf":
-        B, n_rows, p_rows = ctrl.dec.n_domains, ctrl.dec.n_max // 2, ctrl.dec.p_max
+        B, n_rows, p_rows = ctrl.n_domains, ctrl.n_max // 2, ctrl.p_max
     else:
         B, n_rows, p_rows = 1, n, g.n_slopes
     flops = analysis_flops(B, n_rows, p_rows, members)

@@ -160,25 +160,30 @@ class Decomposition:
         """Largest local observation vector: 2 x subapertures of the largest region."""
         return 2 * max(len(s) for s in self.subaps)
 
-    def padded_indices(self, n_act: int, n_subaps: int, blocks: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    def padded_indices(self, n_act: int, n_subaps: int, blocks: int = 2, n_max: int | None = None,
+                       p_max: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """state_idx [B, blocks n_max/2] into a state of ``blocks`` stacked actuator vectors (x = [phi_k; phi_{k-1}]
         for blocks = 2, phi_{k-1} alone for 1) and obs_idx [B, p_max] into the slopes [s_x; s_y], padded with the
-        sentinels blocks * n_act and 2 n_subaps (one past the end)."""
-        width = blocks * (self.n_max // 2)
+        sentinels blocks * n_act and 2 n_subaps (one past the end); n_max / p_max may be widened (to stack
+        several partitions)."""
+        width = blocks * ((n_max or self.n_max) // 2)
         state = np.full((self.n_domains, width), blocks * n_act, dtype=np.int64)
-        obs = np.full((self.n_domains, self.p_max), 2 * n_subaps, dtype=np.int64)
+        obs = np.full((self.n_domains, p_max or self.p_max), 2 * n_subaps, dtype=np.int64)
         for b, (acts, subs) in enumerate(zip(self.actuators, self.subaps)):
             state[b, :blocks * len(acts)] = np.concatenate([acts + j * n_act for j in range(blocks)])
             obs[b, :2 * len(subs)] = np.concatenate([subs, subs + n_subaps])
         return state, obs
 
 
-def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuators: int = 1) -> Decomposition:
+def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuators: int = 1,
+              shifted: bool = False) -> Decomposition:
     """Square estimation domains on the actuator grid and their observation regions (setup only, numpy).
 
     - The (n_subaps+1)-actuator side is cut into ``domains_per_side`` blocks of floor((n_subaps+1)/B)
       actuators, the remainder going one each to the blocks nearest the centre (33 = 6+7+7+7+6), so the
       partition is symmetric about the pupil centre where possible; empty blocks are dropped.
+      ``shifted``: the boundaries move by half a block (33 = 3+7+7+7+6+3), so that every boundary of the
+      unshifted partition runs through the middle of a shifted domain (the paper's second partition).
     - A domain with fewer than ``min_actuators`` actuators is merged into the neighbouring domain it shares the
       most actuator-grid edges with (ties: the smaller one), repeatedly, so that edge slivers of the circular
       pupil do not become tiny, badly observed analyses.
@@ -190,9 +195,14 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
     if margin < 0:
         raise ValueError(f"controller.margin must be >= 0, got {margin}")
     na = geometry.n_subaps + 1
-    blk = np.repeat(np.arange(domains_per_side), _block_sizes(na, domains_per_side))
+    sizes = _block_sizes(na, domains_per_side)
+    if shifted:
+        sizes = np.concatenate([[sizes[0] // 2], (sizes[:-1] - sizes[:-1] // 2) + sizes[1:] // 2,
+                                [sizes[-1] - sizes[-1] // 2]])
+        sizes = sizes[sizes > 0]
+    blk = np.repeat(np.arange(len(sizes)), sizes)
     rc = geometry.actuator_rc
-    label = blk[rc[:, 0]] * domains_per_side + blk[rc[:, 1]]
+    label = blk[rc[:, 0]] * len(sizes) + blk[rc[:, 1]]
     grid = geometry.actuator_index_grid
     # actuator-grid edges between valid actuators (4-neighbours), used for merging
     edges = [(grid[:, :-1], grid[:, 1:]), (grid[:-1, :], grid[1:, :])]

@@ -334,10 +334,10 @@ def test_single_domain_filter_steps_equal_etkf(configs, localisation):
 # ---------------------------------------------------------------------------------------------------- 3. oracle
 
 
-def _domain_loop(controller, rows, HX, y, inflation, r_var):
+def _domain_loop(controller, rows, HX, y, inflation, r_var, dec=None):
     """Per domain: its actuators (both blocks when rows has 2 n_act), its region's x and y slopes, the unpadded
     local etkf_analysis, written back to the domain's rows."""
-    dec = controller.dec
+    dec = controller.dec if dec is None else dec
     n = controller.system.geometry.n_actuators
     ns = controller.system.geometry.n_valid_subaps
     blocks = rows.shape[0] // n
@@ -367,6 +367,20 @@ def test_batched_update_equals_domain_loop(configs, telescope, blocks, inflation
         torch.testing.assert_close(out, ref, rtol=0, atol=1e-10)
         # the local analyses differ from the global one (the test would be void otherwise)
         assert float((out - etkf_analysis(rows, HX, y, letkf.r_inv, inflation)).abs().max()) > 1e-3
+
+
+def test_two_partitions_average_the_shifted_analyses(configs):
+    """partitions = 2: every row is the mean of its analyses in the partition and in the half-domain-shifted one,
+    all in one batch (the oracle loops over both decompositions)."""
+    letkf = make(configs, "letkf", SYS_8M, piston="none", taper=None, members=10, partitions=2)
+    assert len(letkf.decs) == 2 and letkf.n_domains == sum(d.n_domains for d in letkf.decs)
+    first = {tuple(a) for a in letkf.decs[0].actuators}
+    assert not any(tuple(a) in first for a in letkf.decs[1].actuators)      # the second partition really moved
+    r_var = letkf.system.noise_variance
+    for blocks in (2, 1):
+        rows, HX, y = _random_inputs(letkf.system, 10, 3, blocks)
+        ref = 0.5 * sum(_domain_loop(letkf, rows, HX, y, 1.0, r_var, dec) for dec in letkf.decs)
+        torch.testing.assert_close(letkf.update(rows, HX, y), ref, rtol=0, atol=1e-10)
 
 
 def test_taper(configs):

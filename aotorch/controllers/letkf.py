@@ -1,6 +1,7 @@
 """The local ETKF (LETKF): every domain's analysis in one batched eigendecomposition, plus piston removal."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..config import choice, number, require
@@ -32,12 +33,16 @@ class LETKF(ETKF):
     (``piston_in_loop=true``, the ensemble itself is corrected) or only to the mean the command is computed from
     (``piston_in_loop=false``, a post-processing).
 
+    ``partitions=2`` (the paper's perspective): a second partition shifted by half a domain is analysed in the
+    same batch and each row's two analyses are averaged, so no boundary of one partition is a boundary of the
+    other; the piston fit then uses both partitions' domain indicators, E = [E_1, E_2].
+
     Optional ``taper`` (subapertures): r_inv_l *= exp(-dist^2 / (2 taper^2)), dist the Chebyshev distance from
     the bounding box of the subapertures touching the domain to the subaperture centre (observation localisation, Hunt et al. 2007 sec. 2.3).
     """
 
     name = "letkf"
-    extra_fields = ["domains_per_side", "margin", "min_actuators", "piston", "piston_in_loop", "taper"]
+    extra_fields = ["domains_per_side", "margin", "min_actuators", "piston", "piston_in_loop", "taper", "partitions"]
 
     def __init__(self, system, cfg, *, seed=0, cache_dir=None):
         super().__init__(system, cfg, seed=seed, cache_dir=cache_dir)
@@ -51,16 +56,23 @@ class LETKF(ETKF):
         self.piston_in_loop = cfg["piston_in_loop"]
         taper = cfg.get("taper")
         self.taper = None if taper is None else number(cfg, "taper", "controller", lo=0, lo_open=True)
-        self.dec = decompose(g, per_side, margin, min_act)
+        partitions = number({"partitions": 1, **cfg}, "partitions", "controller", int, lo=1, hi=2)
+        self.decs = [decompose(g, per_side, margin, min_act, shifted=bool(j)) for j in range(partitions)]
+        self.dec = self.decs[0]
+        self.n_domains = sum(d.n_domains for d in self.decs)
+        self.n_max, self.p_max = max(d.n_max for d in self.decs), max(d.p_max for d in self.decs)
         n = g.n_actuators
         self._layout = {}
         for blocks in (1, 2):     # x = [phi_k; phi_{k-1}] (2 n rows) or its observed block phi_{k-1} (n rows)
-            state_idx, obs_idx = self.dec.padded_indices(n, g.n_valid_subaps, blocks)
-            self._layout[blocks * n] = self._scatter_plan(torch.as_tensor(state_idx, device=dev), blocks * n)
-        self.obs_idx = torch.as_tensor(obs_idx, device=dev)
+            pads = [d.padded_indices(n, g.n_valid_subaps, blocks, self.n_max, self.p_max) for d in self.decs]
+            state_idx = torch.as_tensor(np.concatenate([s for s, _ in pads]), device=dev)
+            self._layout[blocks * n] = self._scatter_plan(state_idx, blocks * n)
+        self.obs_idx = torch.as_tensor(np.concatenate([o for _, o in pads]), device=dev)
         self.r_inv_local = torch.cat([self.r_inv, self.r_inv.new_zeros(1)])[self.obs_idx] * self._taper(dev, dt)
-        E = torch.zeros(n, self.dec.n_domains, device=dev, dtype=dt)
-        E[torch.arange(n, device=dev), torch.as_tensor(self.dec.domain_of_actuator, device=dev)] = 1.0
+        E = torch.zeros(n, self.n_domains, device=dev, dtype=dt)
+        labels = np.concatenate([d.domain_of_actuator + sum(e.n_domains for e in self.decs[:j])
+                                 for j, d in enumerate(self.decs)])
+        E[torch.arange(n, device=dev).repeat(partitions), torch.as_tensor(labels, device=dev)] = 1.0
         self.E = E
         G = system.fried.apply(E)                                # [p, B]: non-zero on boundary subapertures only
         # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0. Computed in
@@ -82,7 +94,7 @@ class LETKF(ETKF):
         g = self.system.geometry
         rc = torch.as_tensor(g.subap_rc, device=dev, dtype=dt) + 0.5      # subap centres on the actuator grid
         rc = torch.cat([rc, rc, rc.new_zeros(1, 2)])[self.obs_idx]         # [B, p_max, 2]
-        box = torch.as_tensor(self.dec.boxes, device=dev, dtype=dt)                # [B, 2 (lo, hi), 2]
+        box = torch.as_tensor(np.concatenate([d.boxes for d in self.decs]), device=dev, dtype=dt)   # [B, 2, 2]
         # the box of the subapertures touching the domain: actuator box grown by half a subaperture
         centre, half = box.mean(dim=1)[:, None, :], (0.5 * (box[:, 1] - box[:, 0]) + 0.5)[:, None, :]
         dist = ((rc - centre).abs() - half).clamp(min=0).amax(dim=-1)    # Chebyshev distance beyond that box
@@ -96,8 +108,10 @@ class LETKF(ETKF):
         HXl = torch.cat([HX, HX.new_zeros(1, m)])[self.obs_idx]                # [B, p_max, m]
         yl = torch.cat([y, y.new_zeros(1)])[self.obs_idx]                      # [B, p_max]
         Xa_l = etkf_analysis(Xl, HXl, yl, self.r_inv_local, self.inflation, validate=False)
-        out = torch.empty_like(rows)
-        out[dst] = Xa_l.reshape(-1, m)[src]
+        # each row lies in one domain per partition: the partitions' analyses are averaged
+        out = torch.zeros_like(rows).index_add_(0, dst, Xa_l.reshape(-1, m)[src])
+        if len(self.decs) > 1:
+            out = out / len(self.decs)
         if self.piston == "remove":
             n = self.n_act
             c = self.piston_solve @ (y - self.system.fried.apply(out[-n:].mean(dim=1)))
@@ -118,6 +132,6 @@ class LETKF(ETKF):
 
     def summary(self) -> dict:
         out = super().summary()
-        out.update({"n_domains": self.dec.n_domains, "n_max": self.dec.n_max, "p_max": self.dec.p_max,
+        out.update({"n_domains": self.n_domains, "n_max": self.n_max, "p_max": self.p_max, "partitions": len(self.decs),
                     "piston": self.piston, "piston_in_loop": self.piston_in_loop, "taper": self.taper})
         return out
