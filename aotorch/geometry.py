@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.ndimage
 
 
 @dataclass(frozen=True)
@@ -233,7 +234,9 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
         on = np.zeros((na, na), dtype=bool)
         on[rc[acts, 0], rc[acts, 1]] = True
         touch = on[:-1, :-1] | on[1:, :-1] | on[:-1, 1:] | on[1:, 1:]        # subaps with a corner in the domain
-        region = _dilate(touch, margin) & geometry.valid_subaps
+        if margin:
+            touch = scipy.ndimage.binary_dilation(touch, np.ones((2 * margin + 1, 2 * margin + 1), dtype=bool))
+        region = touch & geometry.valid_subaps
         actuators.append(acts)
         subaps.append(np.sort(sub_index[region]))
         boxes.append([rc[acts].min(axis=0), rc[acts].max(axis=0)])
@@ -247,15 +250,3 @@ def _block_sizes(n: int, blocks: int) -> np.ndarray:
     sizes = np.full(blocks, base)
     sizes[np.argsort(np.abs(np.arange(blocks) - (blocks - 1) / 2), kind="stable")[:extra]] += 1
     return sizes
-
-
-def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    """Binary dilation by a (2 radius + 1)^2 square."""
-    out = mask.copy()
-    for _ in range(radius):
-        grown = out.copy()
-        grown[1:] |= out[:-1]; grown[:-1] |= out[1:]
-        grown2 = grown.copy()
-        grown2[:, 1:] |= grown[:, :-1]; grown2[:, :-1] |= grown[:, 1:]
-        out = grown2
-    return out

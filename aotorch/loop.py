@@ -11,7 +11,6 @@ from tqdm.auto import tqdm
 from .controllers.base import Controller, DivergenceError
 from .metrics import residual_variance
 from .system import System
-from .wfs import actuator_phase
 
 
 @dataclass
@@ -72,7 +71,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
             params = params_k
         phi = atm.step()
         if pending is not None:
-            err = actuator_phase(phi, system.geometry) - pending
+            err = system.wfs.actuator_phase(phi) - pending
             logger.estimate(k, (err - err.mean()).square().mean().sqrt())
             pending = None
         residual = phi - system.dm.surface(u_prev)

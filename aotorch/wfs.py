@@ -28,11 +28,6 @@ def corner_phase(phase: torch.Tensor, geometry: Geometry) -> torch.Tensor:
     return 0.25 * (rows[..., idx] + rows[..., idx + 1])
 
 
-def actuator_phase(phase: torch.Tensor, geometry: Geometry) -> torch.Tensor:
-    """The true phase at the valid actuator positions, [..., n_pix, n_pix] -> [..., n_act] (corner values)."""
-    return corner_phase(phase, geometry).flatten(-2)[..., torch.as_tensor(geometry.actuator_flat, device=phase.device)]
-
-
 def _extrapolate_border(x: torch.Tensor, dim: int) -> torch.Tensor:
     """Pad one linearly extrapolated sample at both ends of ``dim``."""
     first = 2 * x.narrow(dim, 0, 1) - x.narrow(dim, 1, 1)
@@ -78,10 +73,14 @@ class ShackHartmann:
         self._act_flat = torch.as_tensor(geometry.actuator_flat, device=device)
         self._valid_flat = torch.as_tensor(np.flatnonzero(geometry.valid_subaps), device=device)
 
+    def actuator_phase(self, phase: torch.Tensor) -> torch.Tensor:
+        """The phase at the valid actuator positions (corner values), [..., n_pix, n_pix] -> [..., n_act]."""
+        return corner_phase(phase, self.geometry).flatten(-2)[..., self._act_flat]
+
     def slopes(self, phase: torch.Tensor) -> torch.Tensor:
         """Slopes of ``phase`` [..., n_pix, n_pix] -> [..., p] (rad across each subaperture)."""
         if self.model == "fried":
-            corners = corner_phase(phase, self.geometry).flatten(-2)[..., self._act_flat]      # [..., n_act]
+            corners = self.actuator_phase(phase)                                             # [..., n_act]
             return self._fried.apply(corners.movedim(-1, 0)).movedim(0, -1)
         g = self.geometry
         ns, q = g.n_subaps, g.pixels_per_subap

@@ -78,7 +78,10 @@ class LETKF(ETKF):
         # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0. Computed in
         # float64: in float32 the null singular value (~1e-7) would pass the cut and invert into a huge piston.
         self.piston_solve = torch.linalg.pinv(G.double(), rtol=1e-10).to(dt)     # [B, p]
-        self.offsets = torch.zeros(n, device=dev, dtype=dt)
+
+    def reset(self) -> None:
+        super().reset()
+        self.offsets = self.zeros_command()      # post-processing piston offsets of the last analysis
 
     @staticmethod
     def _scatter_plan(idx: torch.Tensor, rows: int):
