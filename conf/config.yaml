@@ -5,6 +5,7 @@ defaults:
   - atmosphere: paper
   - noise: mid
   - controller: integrator
+  - model: frozen_flow     # the turbulence model of kf / etkf / letkf: frozen_flow | ar1 (the paper's)
   - experiment: null
 
 wfs:

@@ -503,8 +503,8 @@ def test_piston_post_processing_predicts_like_in_loop_after_one_step(configs, lo
 def piston_runs(configs):
     out = {}
     for piston in ("remove", "none"):
-        # a = 0.98: a shorter model memory, where unremoved differential pistons grow to ~10x the residual
-        letkf = make(configs, "letkf", SYS_8M, piston=piston, members=32, ar1=0.98)
+        # the AR1 model with a = 0.98: a shorter model memory, where unremoved differential pistons grow to ~10x the residual
+        letkf = make(configs, "letkf", SYS_8M, piston=piston, members=32, ar1=0.98, driving_noise="ar1")
         out[piston] = run_loop(letkf.system, letkf, 600, seed=0, log_interval=100)
     return out
 
@@ -669,13 +669,13 @@ def lg_run(configs):
     Cholesky factor of Sigma and an own generator; the ETKF (m = 200 > 2 n_act = 138 at t4) and the KF both run
     in closed loop (fed y_k - S N u_{k-2}) on the same frames. Errors are piston removed (the piston is not
     observable and decorrelates only as a^h, which would dominate the statistics of one chain)."""
-    etkf = make(configs, "etkf", members=LG_MEMBERS)
-    kf = make(configs, "kf")
+    etkf = make(configs, "etkf", members=LG_MEMBERS, driving_noise="ar1")
+    kf = make(configs, "kf", driving_noise="ar1")
     system = etkf.system
     a = kf.a                      # the configured default; the data below are drawn with it
     assert etkf.a == a
     n = system.geometry.n_actuators
-    Sigma = etkf.sampler.covariance.numpy()
+    Sigma = etkf.model.sigma.covariance.numpy()
     L = torch.as_tensor(np.linalg.cholesky(Sigma))
     D = system.fried.dense()
     dm_slopes = lambda u: system.wfs.slopes(system.dm.surface(u))  # noqa: E731   (the physical S N u)
@@ -753,7 +753,8 @@ def test_non_finite_ensemble_is_detected(configs):
 
 
 def test_normal_run_does_not_raise(configs):
-    ctrl = make(configs, "etkf", SYS_8M, members=16, collapse_ratio=1e-9)
+    # the paper's AR1 model: with frozen_flow's small driving noise a 16-member global ETKF converges more slowly
+    ctrl = make(configs, "etkf", SYS_8M, members=16, collapse_ratio=1e-9, driving_noise="ar1", ar1=0.995)
     log = _Log()
     result = run_loop(ctrl.system, ctrl, 200, seed=0, log_interval=20, logger=log)
     assert len(log.scalars) == 10

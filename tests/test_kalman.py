@@ -29,8 +29,12 @@ from aotorch.wfs import FriedModel
 R0, L0, NOISE = 0.525, 25.0, 0.1
 
 
+KF_CFG = {"name": "kf", "ar1": 0.98, "driving_noise": "ar1", "horizon": 20, "model_noise": 0.0, "mode": "stale",
+          "retune_tolerance": 0.02, "tol": 1e-10, "max_iter": 60}
+
+
 def _run_config(noise_variance=NOISE, r0=R0, cache_dir=None, **controller):
-    ctrl = {"name": "kf", "ar1": 0.98, "model_noise": 0.0, "mode": "stale", "tol": 1e-10, "max_iter": 60}
+    ctrl = dict(KF_CFG)
     ctrl.update(controller)
     return {
         "telescope": {"name": "t4", "diameter": 4.0, "n_subaps": 8, "pixels_per_subap": 10,
@@ -51,7 +55,7 @@ def _system(**kw):
 
 
 def _kf_cfg(**kw):
-    cfg = {"name": "kf", "ar1": 0.98, "model_noise": 0.0, "mode": "stale", "tol": 1e-10, "max_iter": 60}
+    cfg = dict(KF_CFG)
     cfg.update(kw)
     return cfg
 
@@ -186,7 +190,7 @@ def test_controller_gain_matches_scipy(system, geom, D):
     """The controller's stored A1 H and P equal those of the scipy DARE of its own model."""
     a = 0.98
     kf = KalmanFilter(system, _kf_cfg())
-    Sigma = kf.sampler.covariance.numpy()
+    Sigma = kf.model.sigma.covariance.numpy()
     assert _rel(Sigma, _vk_sigma(geom)) < 1e-10     # the sampler is exact here (clipped_fraction 0)
     assert _rel(kf.D.numpy(), D) == 0.0
     S_ref, H_ref = _scipy_sigma_gain(a, D, Sigma, NOISE)
@@ -237,7 +241,7 @@ def lg_run(system):
     kf = KalmanFilter(system, _kf_cfg(ar1=a))
     D = kf.D.numpy()
     p, n = D.shape
-    Sigma = kf.sampler.covariance.numpy()
+    Sigma = kf.model.sigma.covariance.numpy()
     r = system.noise_variance
     A1, C, _, _ = _augmented(a, D, Sigma, r)
     Sa, H = _scipy_sigma_gain(a, D, Sigma, r)

@@ -1,48 +1,97 @@
-"""The AR1 turbulence model shared by KF, ETKF and LETKF, its Von Karman sampler, and pseudo-open-loop slopes.
+"""The linear turbulence model shared by KF, ETKF and LETKF, its samplers, and pseudo-open-loop slopes.
 
 State x_k = [phi_k; phi_{k-1}] on the valid actuators (n = 2 n_act), dynamics
-    x_{k+1} = A1 x_k + v_k,   A1 = [[a I, 0], [I, 0]],   Cov v = blockdiag((1 - a^2) Sigma_phi, 0),
+    x_{k+1} = A1 x_k + v_k,   A1 = [[a I, 0], [I, 0]],   Cov v = blockdiag(Q, 0),
 observation (pseudo-open-loop slopes of the two-frame-delay loop)
     y_pol_k = y_k + M_int u_{k-2} = [0 D] x_k + w_k,   w_k ~ N(0, sigma_w^2 I).
-Sigma_phi is the covariance of the sampler below, which equals the Von Karman covariance between actuator
-positions (total r0) whenever its circulant embedding is positive (the default torus makes it so); every law
-uses this same Sigma_phi so that a loss against the KF measures the ensemble approximation alone.
+The driving noise Q (``controller.driving_noise``, see :class:`TurbulenceModel`) is either the paper's AR1 law
+Q = (1 - a^2) Sigma_phi, Sigma_phi the Von Karman covariance between actuator positions (total r0), or the
+frozen-flow increment law: the random walk whose ``horizon``-frame increments have the covariance of the
+configured layers' frozen-flow increments. Both are stationary covariance functions of the actuator separation,
+sampled exactly by circulant embedding; every law uses the same (a, Q) so that a loss against the KF measures
+the ensemble approximation alone.
 """
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 
 from ..atmosphere import fft_size, von_karman_covariance
-from ..config import number, require
+from ..config import choice, number, require
 from ..geometry import Geometry
 
 
-def torus_size(n_side: int, pitch: float, L0: float, r0: float = 1.0) -> tuple[int, np.ndarray]:
-    """The smallest 5-smooth T >= max(2 n_side, 2.5 L0 / pitch) whose circulant embedding of the Von Karman
-    covariance is non-negative (exact minimum-image distances for every actuator pair, no clipping; gives up
-    after 4x and clips). Returns (T, eigenvalues lambda [T, T])."""
+CovarianceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def von_karman_fn(r0: float, L0: float) -> CovarianceFn:
+    """c(dy, dx) = B_VK(|(dy, dx)|) (rad^2; separations in m): the covariance Sigma_phi of the phase."""
+    return lambda dy, dx: von_karman_covariance(np.hypot(dy, dx), r0, L0)
+
+
+def frozen_flow_increment_fn(r0: float, L0: float, speeds, directions_deg, fractions, dt: float, horizon: int,
+                             wind_scale: float = 1.0) -> CovarianceFn:
+    r"""Covariance function of the per-frame driving noise of the frozen-flow random walk (rad^2):
+
+    .. math::
+        Q(\Delta) = \frac{1}{N} \sum_l f_l \big[2 B(|\Delta|) - B(|\Delta - N s_l|) - B(|\Delta + N s_l|)\big],
+        \qquad s_l = w\, v_l\, dt\, (\sin\theta_l, \cos\theta_l) \ \text{(row, col)},
+
+    B the Von Karman covariance at the total r0, f_l the layers' Cn2 fractions, N = ``horizon`` (frames) and w the
+    wind scale. For frozen flow phi_{k+N}(x) = sum_l sqrt(f_l) phi_l(x - N s_l), so N Q is exactly the covariance of
+    the N-frame increment phi_{k+N} - phi_k (layers independent): a random walk driven by Q has the true
+    N-frame increments. Unlike (1 - a^2) Sigma_phi, whose spectrum is that of the phase (k^{-11/3}), its spectrum
+    2 (1 - cos(N k.s)) W(k) / N puts the change where frozen flow puts it (high spatial frequencies move fastest).
+    """
+    layers = []
+    for v, th, f in zip(speeds, directions_deg, fractions):
+        t = math.radians(th)
+        layers.append((f, horizon * wind_scale * v * dt * math.sin(t), horizon * wind_scale * v * dt * math.cos(t)))
+
+    def fn(dy, dx):
+        out = 2.0 * von_karman_covariance(np.hypot(dy, dx), r0, L0)
+        q = np.zeros_like(out)
+        for f, sy, sx in layers:
+            q += f * (out - von_karman_covariance(np.hypot(dy - sy, dx - sx), r0, L0)
+                      - von_karman_covariance(np.hypot(dy + sy, dx + sx), r0, L0))
+        return q / horizon
+    return fn
+
+
+def torus_eigenvalues(T: int, pitch: float, fn: CovarianceFn) -> np.ndarray:
+    """lambda = FFT2(c) [T, T] of the circulant embedding of c on a T x T torus (minimum-image separations)."""
+    i = np.arange(T)
+    i = pitch * np.where(i <= T // 2, i, i - T).astype(float)
+    c = fn(i[:, None] + 0 * i[None, :], 0 * i[:, None] + i[None, :])
+    c = 0.5 * (c + np.roll(np.flip(c, (0, 1)), 1, (0, 1)))        # c(-r) = c(r) exactly, also at T / 2
+    return np.fft.fft2(c).real
+
+
+def torus_size(n_side: int, pitch: float, L0: float, fn: CovarianceFn) -> tuple[int, np.ndarray]:
+    """The smallest 5-smooth T >= max(2 n_side, 2.5 L0 / pitch) whose circulant embedding of c is non-negative
+    (exact minimum-image separations for every actuator pair, no clipping; gives up after 4x and clips).
+    Returns (T, eigenvalues lambda [T, T])."""
     need = max(2 * n_side, math.ceil(2.5 * L0 / pitch))
     T = fft_size(need)
     while True:
-        i = np.arange(T)
-        i = np.minimum(i, T - i)
-        lam = np.fft.fft2(von_karman_covariance(pitch * np.hypot(i[:, None], i[None, :]), r0, L0)).real
+        lam = torus_eigenvalues(T, pitch, fn)
         if lam.min() >= -1e-12 * lam.max() or T >= 4 * need:
             return T, lam
         T = fft_size(T + 1)
 
 
-class VonKarmanSampler:
-    """Draws phi ~ N(0, Sigma_phi) on the valid actuators by circulant embedding (Dietrich & Newsam 1997).
+class CirculantSampler:
+    """Draws z ~ N(0, C) on the valid actuators, C_ij = c(x_i - x_j) a stationary covariance, by circulant
+    embedding (Dietrich & Newsam 1997).
 
-    On a T x T torus of pitch d the covariance c(r) = B_VK(|r|_min-image) is circulant with eigenvalues
-    lambda = FFT2(c) (real); e = FFT2(sqrt(lambda / T^2) (xi_1 + i xi_2)), xi iid N(0, 1), has real and imaginary
-    parts that are two independent samples of covariance circ(c). Negative lambda (a too small torus) are clipped
-    to 0 and :attr:`covariance` is then the clipped embedding's covariance, computed exactly, never B_VK silently.
+    On a T x T torus of pitch d the covariance c(minimum-image separation) is circulant with eigenvalues
+    lambda = FFT2(c) (real, c even); e = FFT2(sqrt(lambda / T^2) (xi_1 + i xi_2)), xi iid N(0, 1), has real and
+    imaginary parts that are two independent samples of covariance circ(c). Negative lambda (a too small torus)
+    are clipped to 0 and :attr:`covariance` [n_act, n_act] is then the clipped embedding's covariance, computed
+    exactly, never c silently.
 
     Cost per draw of m members: m T^2 / 2 normal draws and ceil(m/2) complex FFTs of T x T, about
     2.5 m T^2 log2(T^2) flop (40 m, T = 162, m = 197: 0.2 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a
@@ -52,19 +101,24 @@ class VonKarmanSampler:
     to 1000 actuators (8 m, 16 m) and the FFT above (40 m).
 
     Args:
-        geometry: actuator grid; r0, L0 in m (r0 at the science wavelength); device, dtype of the samples;
-        method: ``auto`` | ``fft`` | ``cholesky``.
+        geometry: actuator grid; fn: c(dy, dx) with separations in m (numpy, vectorised); L0 (m) sets the
+        smallest torus; device, dtype of the samples; method: ``auto`` | ``fft`` | ``cholesky``; T: a torus
+        size to use as is (None: :func:`torus_size`).
     """
 
-    def __init__(self, geometry: Geometry, r0: float, L0: float, device, dtype, method: str = "auto"):
-        self.T, lam = torus_size(geometry.n_subaps + 1, geometry.pitch, L0, r0)
-        self.clipped_fraction = float(-lam[lam < 0].sum() / np.abs(lam).sum())
+    def __init__(self, geometry: Geometry, fn: CovarianceFn, L0: float, device, dtype, method: str = "auto",
+                 T: int | None = None):
+        if T is None:
+            self.T, lam = torus_size(geometry.n_subaps + 1, geometry.pitch, L0, fn)
+        else:
+            self.T, lam = T, torus_eigenvalues(T, geometry.pitch, fn)
+        self.clipped_fraction = float(np.clip(-lam, 0.0, None).sum() / np.abs(lam).sum())
         lam = np.clip(lam, 0.0, None)
         c_emb = np.fft.ifft2(lam).real                             # covariance of the embedding (== c if lam >= 0)
         rc = geometry.actuator_rc
         dr = (rc[:, None, 0] - rc[None, :, 0]) % self.T
         dc = (rc[:, None, 1] - rc[None, :, 1]) % self.T
-        self.r0, self.L0 = float(r0), float(L0)
+        self.L0 = float(L0)
         self.covariance = torch.as_tensor(c_emb[dr, dc], device=device, dtype=dtype)      # [n_act, n_act]
         self._sqrt_lam = torch.as_tensor(np.sqrt(lam / self.T ** 2), device=device,
                                          dtype=torch.float64 if dtype == torch.float64 else torch.float32)
@@ -93,16 +147,105 @@ class VonKarmanSampler:
         return fields[:, self._flat].T.to(self.dtype).contiguous()
 
 
+class VonKarmanSampler(CirculantSampler):
+    """:class:`CirculantSampler` of Sigma_phi, the Von Karman covariance B_VK(|x_i - x_j|) (r0, L0 in m)."""
+
+    def __init__(self, geometry: Geometry, r0: float, L0: float, device, dtype, method: str = "auto"):
+        super().__init__(geometry, von_karman_fn(r0, L0), L0, device, dtype, method)
+        self.r0 = float(r0)
+
+
 def parse_ar1(cfg: Mapping[str, Any]) -> float:
     """controller.ar1: the AR1 coefficient a, in (0, 1)."""
     return number(cfg, "ar1", "controller", lo=0, hi=1, lo_open=True, hi_open=True)
 
 
-def scaled_model(a: float, r0_model: float, params: Mapping[str, float]) -> tuple[float, float]:
-    """Model update for new turbulence parameters: Sigma_phi scales as (r0 / r0_model)^(-5/3) and the AR1
-    decorrelation follows the wind, a -> a^wind_scale (a = exp(-v dt / l) for frozen flow). Returns
-    (a_new, sigma_scale)."""
-    scale = (params["r0"] / r0_model) ** (-5.0 / 3.0)
-    a_new = a ** max(params["wind_scale"], 1e-6)
-    require(0.0 < a_new < 1.0, "controller.ar1", f"the wind change gives a = {a_new}, outside (0, 1)")
-    return a_new, scale
+DRIVING_NOISE = ("ar1", "frozen_flow")
+
+
+class TurbulenceModel:
+    """The model (a, Q) every Kalman-type law uses, and its update when the turbulence parameters change.
+
+    ``controller.driving_noise``:
+
+    * ``ar1`` (the paper's): Q = (1 - a^2) s Sigma_phi, so Cov phi = s Sigma_phi is stationary. A new r0 scales
+      s = (r0 / r0_model)^(-5/3); a wind scale w maps a -> a^w (a = exp(-v dt / l) for frozen flow).
+    * ``frozen_flow``: Q = s Q_N (:func:`frozen_flow_increment_fn`, N = ``controller.horizon`` frames, the
+      configured layers' speeds, directions and fractions, wind scale w); a is kept (it only damps the random
+      walk). The model knows the layers' velocities as it knows r0 and L0 (an ideal profiler).
+
+    Attributes: a, scale, wind_scale (in force), ``sigma`` (sampler of Sigma_phi, for initial ensembles) and
+    ``driving`` (sampler of Q / scale; Q itself is :meth:`driving_covariance`).
+    """
+
+    def __init__(self, system, cfg: Mapping[str, Any], device, dtype, method: str = "auto"):
+        self.a0 = self.a = parse_ar1(cfg)
+        self.kind = choice(cfg, "driving_noise", "controller", DRIVING_NOISE)
+        self.horizon = number(cfg, "horizon", "controller", int, lo=1)
+        atm = system.config.atmosphere
+        self.atm, self.geometry = atm, system.geometry
+        self.device, self.dtype, self.method = device, dtype, method
+        self.r0_model = atm.r0
+        self.sigma = VonKarmanSampler(system.geometry, atm.r0, atm.L0, device, dtype, method)
+        self.scale, self.wind_scale = 1.0, 1.0
+        self.driving = self._driving_sampler(1.0)
+
+    def _driving_sampler(self, wind_scale: float) -> CirculantSampler:
+        if self.kind == "ar1":
+            return self.sigma
+        atm = self.atm
+        fn = frozen_flow_increment_fn(atm.r0, atm.L0, atm.speeds, atm.directions, atm.fractions, atm.dt,
+                                      self.horizon, wind_scale)
+        return CirculantSampler(self.geometry, fn, atm.L0, self.device, self.dtype, self.method, T=self.sigma.T)
+
+    @property
+    def driving_factor(self) -> float:
+        """Q = driving_factor * driving.covariance."""
+        return self.scale * ((1.0 - self.a ** 2) if self.kind == "ar1" else 1.0)
+
+    def driving_covariance(self) -> torch.Tensor:
+        """Q [n_act, n_act] in force."""
+        return self.driving_factor * self.driving.covariance
+
+    def sample_driving(self, m: int, generator: torch.Generator) -> torch.Tensor:
+        """V ~ N(0, Q) [n_act, m]."""
+        return math.sqrt(self.driving_factor) * self.driving.sample(m, generator)
+
+    def key(self) -> dict:
+        """Everything Q and a depend on (for on-disk caches)."""
+        atm = self.atm
+        key = {"kind": self.kind, "a": self.a, "scale": self.scale, "r0": self.r0_model, "L0": atm.L0,
+               "T": self.sigma.T}
+        if self.kind == "frozen_flow":
+            key.update(horizon=self.horizon, wind_scale=self.wind_scale, speeds=list(atm.speeds),
+                       directions=list(atm.directions), fractions=list(atm.fractions), dt=atm.dt)
+        return key
+
+    def target(self, params: Mapping[str, float]) -> tuple[float, float, float]:
+        """(a, scale, wind_scale) of the model for turbulence parameters {r0, wind_scale}."""
+        scale = (params["r0"] / self.r0_model) ** (-5.0 / 3.0)
+        w = max(params["wind_scale"], 1e-6)
+        if self.kind == "frozen_flow":
+            return self.a0, scale, w
+        a = self.a0 ** w
+        require(0.0 < a < 1.0, "controller.ar1", f"the wind change gives a = {a}, outside (0, 1)")
+        return a, scale, w
+
+    def moved(self, params: Mapping[str, float], tolerance: float) -> bool:
+        """True when r0^(-5/3) or the decorrelation rate (1 - a for ar1, the wind scale for frozen_flow) moved
+        by more than ``tolerance`` (relative) from the model in force."""
+        a, scale, w = self.target(params)
+        rate = (1 - a) / (1 - self.a) if self.kind == "ar1" else w / self.wind_scale
+        return abs(scale / self.scale - 1) > tolerance or abs(rate - 1) > tolerance
+
+    def update(self, params: Mapping[str, float]) -> None:
+        """Put the model for ``params`` in force (frozen_flow: a new Q sampler when the wind changed)."""
+        a, scale, w = self.target(params)
+        if self.kind == "frozen_flow" and w != self.wind_scale:
+            self.driving = self._driving_sampler(w)
+        self.a, self.scale, self.wind_scale = a, scale, w
+
+    def summary(self) -> dict:
+        return {"ar1": self.a0, "driving_noise": self.kind, "horizon": self.horizon,
+                "sampler": self.sigma.method, "sampler_torus": self.sigma.T,
+                "sampler_clipped_fraction": max(self.sigma.clipped_fraction, self.driving.clipped_fraction)}

@@ -7,22 +7,22 @@ import torch
 
 from ..config import ConfigError, choice, number, reject_unknown, require
 from ..linalg import etkf_analysis
-from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
+from .ar1 import TurbulenceModel
 from .base import Controller, DivergenceError, PseudoOpenLoop
 
-ENSEMBLE_FIELDS = ["name", "members", "ar1", "inflation", "model_noise", "collapse_ratio", "divergence_ratio",
+ENSEMBLE_FIELDS = ["name", "members", "ar1", "driving_noise", "horizon", "inflation", "model_noise", "collapse_ratio", "divergence_ratio",
                    "sampler", "noise_localisation"]
 
 
 class ETKF(Controller):
-    """ETKF on the AR1 model of :mod:`.ar1` (Hunt et al. 2007 analysis, :func:`aotorch.linalg.etkf_analysis`).
+    """ETKF on the linear model of :mod:`.ar1` (Hunt et al. 2007 analysis, :func:`aotorch.linalg.etkf_analysis`).
 
     Per frame k, with the forecast ensemble X_{k|k-1} [n, m] of x = [phi_k; phi_{k-1}]:
         y_pol_k = y_k + M_int u_{k-2},   HX = D X[phi_{k-1}] (Fried model on every member),
         X_{k|k} = analysis(X_{k|k-1}, HX, y_pol_k, r_inv = 1 / (noise_variance + model_noise), rho),
-        X_{k+1|k} = A1 X_{k|k} + [V_k; 0],  V_k = sqrt(s (1 - a^2)) xi,  xi ~ N(0, Sigma_phi) (sampler),
+        X_{k+1|k} = A1 X_{k|k} + [V_k; 0],  V_k ~ N(0, Q) (TurbulenceModel.sample_driving, m columns),
         u_k = F mean(phi_{k+1|k}),
-    s = (r0 / r0_model)^(-5/3) and a follow the turbulence parameters without any Riccati solve.
+    Q and a follow the turbulence parameters (TurbulenceModel.update) without any Riccati solve.
 
     Noise localisation (``noise_localisation=true``, default): the forecast block phi_k = a phi_{k-1} + V_{k-1}
     holds the driving noise V_{k-1}, independent of y_k by construction (y_k sees phi_{k-1} only). The exact
@@ -33,8 +33,8 @@ class ETKF(Controller):
     update), whose spurious V-slope correlations degrade small ensembles (8 m, m = 64, a = 0.995: 1.72 rad^2
     instead of 0.61) and make the mean error grow exponentially at a = 0.98 (see the README).
 
-    Config: ``members`` m >= 2, ``ar1`` a, ``inflation`` rho >= 1, ``model_noise`` (rad^2 added to R),
-    ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see VonKarmanSampler). Divergence is checked at each log
+    Config: ``members`` m >= 2, ``ar1`` a, ``driving_noise`` / ``horizon`` (Q), ``inflation`` rho >= 1, ``model_noise`` (rad^2 added to R),
+    ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see CirculantSampler). Divergence is checked at each log
     interval (no per-frame host sync): the run stops with DivergenceError when the ensemble is not finite, when
     its spread falls below ``collapse_ratio`` times its initial value, or when the innovation RMS exceeds
     ``divergence_ratio`` times what the ensemble itself predicts, sqrt(mean var(HX) + R) (a filter that has lost
@@ -48,7 +48,6 @@ class ETKF(Controller):
         super().__init__(system, cfg)
         reject_unknown(cfg, "controller", ENSEMBLE_FIELDS + self.extra_fields)
         self.m = number(cfg, "members", "controller", int, lo=2)
-        self.a0 = self.a = parse_ar1(cfg)
         self.inflation = number(cfg, "inflation", "controller", lo=1)
         self.model_noise = number(cfg, "model_noise", "controller", lo=0)
         self.collapse_ratio = number(cfg, "collapse_ratio", "controller", lo=0, hi=1, hi_open=True)
@@ -58,24 +57,26 @@ class ETKF(Controller):
             raise ConfigError("wfs.noise_variance: the ensemble analysis needs noise_variance + "
                               "controller.model_noise > 0")
         dev, dt = system.device, system.dtype
-        atm = system.config.atmosphere
-        self.r0_model = atm.r0
         method = choice(cfg, "sampler", "controller", ("auto", "fft", "cholesky"))
-        self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, dev, dt, method)
-        self.scale = 1.0
+        self.model = TurbulenceModel(system, cfg, dev, dt, method)
         self.r_inv = torch.full((self.p,), 1.0 / r_var, device=dev, dtype=dt)
         self.fit = system.fit_matrix
         self.generator = torch.Generator(device=dev)
         self.seed = seed
-        self.noise_localisation = cfg.get("noise_localisation", True)
+        self.noise_localisation = cfg.get("noise_localisation")
         require(isinstance(self.noise_localisation, bool), "controller.noise_localisation", "must be true or false")
         self.pol = PseudoOpenLoop(system)
         self.reset()
 
+    @property
+    def a(self) -> float:
+        """The AR1 coefficient in force (TurbulenceModel.a)."""
+        return self.model.a
+
     def reset(self) -> None:
-        """Initial ensemble from the stationary AR1 law: phi_{-1} ~ N(0, Sigma), phi_0 = a phi_{-1} + v."""
+        """Initial ensemble: phi_{-1} ~ N(0, s Sigma_phi) (the turbulence's law), phi_0 = a phi_{-1} + V."""
         self.generator.manual_seed(self.seed + 7_919)
-        prev = self.sampler.sample(self.m, self.generator) * math.sqrt(self.scale)
+        prev = self.model.sigma.sample(self.m, self.generator) * math.sqrt(self.model.scale)
         self.X = torch.cat([self._forecast(prev), prev], dim=0)
         self.pol.reset()
         self.spread0 = float(self.X[: self.n_act].std(dim=1).mean())
@@ -84,9 +85,9 @@ class ETKF(Controller):
 
     def _forecast(self, phi: torch.Tensor) -> torch.Tensor:
         """phi_{k+1} = a phi_k + V_k for phi [n_act, m]; keeps (a, V_k) for the next analysis."""
-        self.V = math.sqrt(self.scale * (1.0 - self.a ** 2)) * self.sampler.sample(self.m, self.generator)
-        self.a_forecast = self.a
-        return self.a * phi + self.V
+        self.V = self.model.sample_driving(self.m, self.generator)
+        self.a_forecast = self.model.a
+        return self.a_forecast * phi + self.V
 
     def analysis(self, X: torch.Tensor, HX: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """X_{k|k} [n, m] from X_{k|k-1} [n, m], HX [p, m], y_pol [p] (see noise localisation above)."""
@@ -118,7 +119,7 @@ class ETKF(Controller):
         return self.X[: self.n_act].mean(dim=1)
 
     def turbulence_changed(self, params) -> None:
-        self.a, self.scale = scaled_model(self.a0, self.r0_model, params)
+        self.model.update(params)
 
     def scalars(self) -> dict:
         spread = self.X[: self.n_act].std(dim=1).mean()
@@ -136,6 +137,5 @@ class ETKF(Controller):
         return {"spread": spread, "innovation_ratio": self.innovation_ratio}
 
     def summary(self) -> dict:
-        return {"members": self.m, "ar1": self.a0, "inflation": self.inflation, "model_noise": self.model_noise,
-                "sampler": self.sampler.method, "sampler_torus": self.sampler.T,
-                "noise_localisation": self.noise_localisation, "sampler_clipped_fraction": self.sampler.clipped_fraction}
+        return {"members": self.m, "inflation": self.inflation, "model_noise": self.model_noise,
+                "noise_localisation": self.noise_localisation, **self.model.summary()}

@@ -9,16 +9,16 @@ import torch
 from ..config import choice, number, reject_unknown
 from ..linalg import RiccatiError, kalman_gain, solve_filter_dare
 from ..system import cached
-from .ar1 import VonKarmanSampler, parse_ar1, scaled_model
+from .ar1 import TurbulenceModel
 from .base import Controller, PseudoOpenLoop
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, tol: float, max_iter: int):
     """P, the stationary prior covariance of phi_k given the slopes of phi_0 .. phi_{k-1}:
 
-        P = a^2 (P - P D^T (D P D^T + R)^{-1} D P) + Q,   Q = (1 - a^2) Sigma_phi [n_act, n_act],  R = r_var I.
+        P = a^2 (P - P D^T (D P D^T + R)^{-1} D P) + Q,   Q [n_act, n_act] (TurbulenceModel),  R = r_var I.
 
     The augmented DARE of x = [phi_k; phi_{k-1}] (A1, C = [0 D]) has the solution
     Sigma = [[a^2 P + Q, a P], [a P, P]] (the second block of x is the delayed copy the slopes see), so this
@@ -52,7 +52,7 @@ class KalmanFilter(Controller):
     actuators), shared with the ensemble laws. Per step only matrix-vector work.
     The gain is cached on disk (``sim.cache_dir``) under a hash of everything it depends on.
 
-    Config: ``ar1`` (a), ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),
+    Config: ``ar1`` (a), ``driving_noise`` and ``horizon`` (Q, see :class:`.ar1.TurbulenceModel`), ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),
     ``mode`` (``stale``: keep the initial gain when the turbulence changes; ``retune``: re-solve the Riccati
     equation for the new r0 / wind, see :meth:`turbulence_changed`), ``retune_tolerance``, ``tol``, ``max_iter``
     of the doubling solver.
@@ -62,54 +62,50 @@ class KalmanFilter(Controller):
 
     def __init__(self, system, cfg, *, seed=0, cache_dir=None):
         super().__init__(system, cfg)
-        reject_unknown(cfg, "controller", ["name", "ar1", "model_noise", "mode", "retune_tolerance", "tol", "max_iter"])
-        self.a0 = self.a = parse_ar1(cfg)
+        reject_unknown(cfg, "controller", ["name", "ar1", "driving_noise", "horizon", "model_noise", "mode",
+                                           "retune_tolerance", "tol", "max_iter"])
+        # the KF needs only Q, built on the CPU in float64 from the same samplers the ensembles draw from
+        self.model = TurbulenceModel(system, cfg, "cpu", torch.float64, "fft")
+        self.a0 = self.model.a0
         self.model_noise = number(cfg, "model_noise", "controller", lo=0)
         self.mode = choice(cfg, "mode", "controller", ("stale", "retune"))
-        self.retune_tolerance = number({"retune_tolerance": 0.02, **cfg}, "retune_tolerance", "controller", lo=0)
+        self.retune_tolerance = number(cfg, "retune_tolerance", "controller", lo=0)
         self.tol = number(cfg, "tol", "controller", lo=0, lo_open=True)
         self.max_iter = number(cfg, "max_iter", "controller", int, lo=1)
         self.cache_dir = cache_dir
-        atm = system.config.atmosphere
-        self.r0_model = atm.r0
-        # the KF only needs the sampler's covariance (so that it shares Sigma_phi with the ensembles)
-        self.sampler = VonKarmanSampler(system.geometry, atm.r0, atm.L0, "cpu", torch.float64, "fft")
         self.D = system.fried.dense()
         self.fit = system.fit_matrix
         self.r_var = system.noise_variance + self.model_noise
         self.retunes, self.retune_s = 0, 0.0
-        self._set_gain(self.a, 1.0)
+        self._set_gain()
         self.riccati_s0, self.cache_hit0 = self.riccati_s, self.cache_hit
         self.pol = PseudoOpenLoop(system)
         self.reset()
 
-    def _solve(self, a: float, scale: float) -> tuple[torch.Tensor, float, int, bool]:
-        """P for (a, Sigma_phi scale), from the cache when possible. Returns (P, solve_s, iterations, hit)."""
-        g = self.system.geometry
+    def _solve(self) -> tuple[torch.Tensor, float, int, bool]:
+        """P for the model in force, from the cache when possible. Returns (P, solve_s, iterations, hit)."""
+        g, model = self.system.geometry, self.model
         key = json.dumps({"v": CACHE_VERSION, "D": g.diameter, "ns": g.n_subaps, "thr": g.threshold,
-                          "r0": self.r0_model, "L0": self.sampler.L0, "T": self.sampler.T, "a": a,
-                          "scale": scale, "r": self.r_var, "tol": self.tol}, sort_keys=True)
+                          "model": model.key(), "r": self.r_var, "tol": self.tol}, sort_keys=True)
 
         def compute() -> dict:
-            Q = (1 - a ** 2) * scale * self.sampler.covariance
             t0 = time.perf_counter()
-            P, iterations = reduced_riccati(a, self.D.to("cpu", torch.float64), Q, self.r_var, self.tol,
-                                            self.max_iter)
+            P, iterations = reduced_riccati(model.a, self.D.to("cpu", torch.float64), model.driving_covariance(),
+                                            self.r_var, self.tol, self.max_iter)
             return {"P": P, "riccati_s": time.perf_counter() - t0, "iterations": iterations}
 
         blob, hit = cached(self.cache_dir, "kf", key, compute)
         return blob["P"], blob["riccati_s"], blob["iterations"], hit
 
-    def _set_gain(self, a: float, scale: float) -> None:
-        P, self.riccati_s, self.riccati_iterations, self.cache_hit = self._solve(a, scale)
+    def _set_gain(self) -> None:
+        P, self.riccati_s, self.riccati_iterations, self.cache_hit = self._solve()
         dev, dt = self.system.device, self.system.dtype
+        a = self.a = self.model.a
         self.P = P.to(dev, dt)
         H = augmented_gain(P, a, self.D.to("cpu", torch.float64), self.r_var)
-        self.scale = scale
         n = self.n_act
         # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
         self.A1H = torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt)
-        self.a = a
 
     def reset(self) -> None:
         self.x = torch.zeros(2 * self.n_act, device=self.system.device, dtype=self.system.dtype)
@@ -131,16 +127,14 @@ class KalmanFilter(Controller):
         return self.x[: self.n_act]
 
     def turbulence_changed(self, params) -> None:
-        """``retune``: re-solve when Sigma_phi's scale or the decorrelation 1 - a moved by more than
-        ``retune_tolerance`` (relative) since the last solve, so a ramp costs a few solves, not one per frame."""
-        if self.mode != "retune":
-            return
-        a, scale = scaled_model(self.a0, self.r0_model, params)
-        tol = self.retune_tolerance
-        if abs(scale / self.scale - 1) <= tol and abs((1 - a) / (1 - self.a) - 1) <= tol:
+        """``retune``: re-solve when r0^(-5/3) or the model's decorrelation rate moved by more than
+        ``retune_tolerance`` (relative) since the last solve (:meth:`.ar1.TurbulenceModel.moved`), so a ramp costs
+        a few solves, not one per frame."""
+        if self.mode != "retune" or not self.model.moved(params, self.retune_tolerance):
             return
         t0 = time.perf_counter()
-        self._set_gain(a, scale)
+        self.model.update(params)
+        self._set_gain()
         self.retunes += 1
         self.retune_s += time.perf_counter() - t0
 
@@ -148,7 +142,10 @@ class KalmanFilter(Controller):
         return {"innovation_rms": self.innovation_rms}
 
     def summary(self) -> dict:
-        return {"ar1": self.a0, "riccati_s": self.riccati_s0, "riccati_cache_hit": self.cache_hit0,
-                "riccati_iterations": self.riccati_iterations, "model_noise": self.model_noise,
-                "kf_mode": self.mode, "retunes": self.retunes, "retune_s": self.retune_s,
-                "sampler_clipped_fraction": self.sampler.clipped_fraction}
+        out = self.model.summary()
+        for key in ("sampler", "sampler_torus"):
+            out.pop(key)
+        out.update({"riccati_s": self.riccati_s0, "riccati_cache_hit": self.cache_hit0,
+                    "riccati_iterations": self.riccati_iterations, "model_noise": self.model_noise,
+                    "kf_mode": self.mode, "retunes": self.retunes, "retune_s": self.retune_s})
+        return out

@@ -56,7 +56,7 @@ class LETKF(ETKF):
         self.piston_in_loop = cfg["piston_in_loop"]
         taper = cfg.get("taper")
         self.taper = None if taper is None else number(cfg, "taper", "controller", lo=0, lo_open=True)
-        partitions = number({"partitions": 1, **cfg}, "partitions", "controller", int, lo=1, hi=2)
+        partitions = number(cfg, "partitions", "controller", int, lo=1, hi=2)
         self.decs = [decompose(g, per_side, margin, min_act, shifted=bool(j)) for j in range(partitions)]
         self.dec = self.decs[0]
         self.n_domains = sum(d.n_domains for d in self.decs)
@@ -130,7 +130,7 @@ class LETKF(ETKF):
     def prediction(self) -> torch.Tensor:
         mean = self.X[: self.n_act].mean(dim=1)
         if self.piston == "remove" and not self.piston_in_loop:
-            mean = mean + self.a * self.offsets
+            mean = mean + self.a_forecast * self.offsets
         return mean
 
     def summary(self) -> dict:

@@ -1,0 +1,203 @@
+"""The turbulence model shared by the Kalman-type laws (aotorch.controllers.ar1), against independent truths.
+
+* the frozen-flow driving noise Q_N against a direct 2-D quadrature of the Von Karman PSD times the frozen-flow
+  increment filter 2 (1 - cos(2 pi N f.s)) (no Bessel functions, no covariance code);
+* its circulant embedding on the default torus is exact, and its FFT draws have covariance Q (Wishart bounds);
+* the KF built on it has the stationary gain of scipy's DARE for that Q, and retuning it for a new wind speed
+  gives the filter built for the faster layers;
+* the (a, Q) pair is the same object in KF, ETKF and LETKF, and the config layer names bad values.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from aotorch.atmosphere import von_karman_psd
+from aotorch.config import ConfigError, parse_config
+from aotorch.controllers import build_controller
+from aotorch.controllers.ar1 import CirculantSampler, frozen_flow_increment_fn
+from aotorch.geometry import build_geometry
+from aotorch.system import build_system
+
+CONF_DIR = str((Path(__file__).resolve().parent.parent / "conf").resolve())
+R0, L0, DT = 0.525, 25.0, 0.002
+SPEEDS, DIRECTIONS, FRACTIONS = (7.5, 12.5, 15.0), (0.0, 90.0, 45.0), (0.5, 0.17, 0.33)
+F64 = torch.float64
+T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "telescope.pixels_per_subap=10",
+      "telescope.transmission_threshold=0.5", "telescope.domains_per_side=2", "telescope.domain_margin=1",
+      "telescope.domain_min_actuators=1"]
+
+
+def _psd_quadrature(dy, dx, horizon, f_max=60.0, df=2e-3, n_theta=256):
+    """(1/N) sum_l f_l int W(f) 2 (1 - cos(2 pi f.(N s_l))) cos(2 pi f.Delta) d^2f on a polar grid (midpoint rule
+    in f and theta), plus the analytic tail beyond f_max at Delta = 0, where the angular mean of the filter
+    tends to 2: int_{f_max}^inf 2 pi f W 2 df = 4 pi c r0^(-5/3) (3/5) f_max^(-5/3) (W ~ c r0^(-5/3) f^(-11/3))."""
+    f = (np.arange(int(f_max / df)) + 0.5) * df
+    th = (np.arange(n_theta) + 0.5) * (2 * math.pi / n_theta)
+    fy, fx = f[:, None] * np.sin(th)[None, :], f[:, None] * np.cos(th)[None, :]
+    filt = np.zeros_like(fy)
+    for v, d, frac in zip(SPEEDS, DIRECTIONS, FRACTIONS):
+        t = math.radians(d)
+        sy, sx = horizon * v * DT * math.sin(t), horizon * v * DT * math.cos(t)
+        filt += frac * 2.0 * (1.0 - np.cos(2 * math.pi * (fy * sy + fx * sx)))
+    w = von_karman_psd(f, R0, L0)[:, None]
+    value = float(np.sum(w * filt * np.cos(2 * math.pi * (fy * dy + fx * dx)) * f[:, None]) * df * (2 * math.pi / n_theta))
+    if dy == 0 and dx == 0:
+        c = von_karman_psd(1.0, R0, 1e12)                      # c r0^(-5/3) (L0 -> inf: the power law)
+        value += 4 * math.pi * c * 0.6 * f_max ** (-5.0 / 3.0)
+    return value / horizon
+
+
+@pytest.mark.parametrize("horizon", [5, 20])
+@pytest.mark.parametrize("dy, dx", [(0.0, 0.0), (0.0, 0.5), (0.5, 0.0), (0.5, -1.0)])
+def test_increment_covariance_matches_the_psd(horizon, dy, dx):
+    fn = frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, horizon)
+    truth = _psd_quadrature(dy, dx, horizon)
+    value = float(fn(np.array(dy), np.array(dx)))
+    zero = _psd_quadrature(0.0, 0.0, horizon)
+    assert abs(value - truth) < 2e-3 * zero, (value, truth, zero)
+
+
+def test_increment_covariance_follows_the_wind_axis():
+    """One layer blowing along +x (direction 0): the increments decorrelate faster along the wind than across
+    it, and the same layer along +y is the transpose. A wind scale w is the speed w v."""
+    one = lambda d, w=1.0, v=15.0: frozen_flow_increment_fn(R0, L0, [v], [d], [1.0], DT, 20, w)  # noqa: E731
+    along, across = float(one(0.0)(np.array(0.0), np.array(0.5))), float(one(0.0)(np.array(0.5), np.array(0.0)))
+    assert along < across
+    assert float(one(90.0)(np.array(0.5), np.array(0.0))) == pytest.approx(along, rel=1e-12)
+    assert float(one(0.0, 1.5)(np.array(0.0), np.array(0.5))) == pytest.approx(
+        float(one(0.0, 1.0, 22.5)(np.array(0.0), np.array(0.5))), rel=1e-12)
+    # the random walk's N-frame increment, N Q, grows with N (no saturation before N v dt ~ L0)
+    q = [k * float(frozen_flow_increment_fn(R0, L0, [15.0], [0.0], [1.0], DT, k)(np.array(0.0), np.array(0.0)))
+         for k in (1, 5, 20, 80)]
+    assert all(b > a for a, b in zip(q, q[1:]))
+
+
+@pytest.fixture(scope="module")
+def geom8():
+    return build_geometry(8.0, 16, 10, 0.5)
+
+
+def _q_matrix(geometry, horizon=20):
+    xy = geometry.actuator_rc.astype(float) * geometry.pitch
+    d = xy[:, None, :] - xy[None, :, :]
+    return frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, horizon)(d[..., 0], d[..., 1])
+
+
+@pytest.mark.parametrize("diameter, n_subaps", [(8.0, 16), (16.0, 32)])
+def test_increment_embedding_is_exact(diameter, n_subaps):
+    g = build_geometry(diameter, n_subaps, 10, 0.5)
+    fn = frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, 20)
+    s = CirculantSampler(g, fn, L0, "cpu", F64, "fft")
+    Q = _q_matrix(g)
+    assert s.clipped_fraction < 1e-12
+    assert np.abs(s.covariance.numpy() - Q).max() < 1e-9 * np.abs(Q).max()
+    assert np.linalg.eigvalsh(Q)[0] > 0                      # a proper covariance between actuator positions
+
+
+def test_increment_sampler_draws(geom8):
+    fn = frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, 20)
+    s = CirculantSampler(geom8, fn, L0, "cpu", F64, "fft")
+    gen = torch.Generator().manual_seed(5)
+    N = 4000
+    X = torch.cat([s.sample(500, gen) for _ in range(N // 500)], dim=1).numpy()
+    Q = s.covariance.numpy()
+    S = X @ X.T / N
+    d = np.diag(Q)
+    sd = np.sqrt((Q ** 2 + d[:, None] * d[None, :]) / N)        # Wishart: Var S_ij = (Q_ij^2 + Q_ii Q_jj) / N
+    assert np.all(np.abs(S - Q) < 6 * sd), float((np.abs(S - Q) / sd).max())
+    # the mean of the diagonal: Var = 2 tr(Q^2) / (n^2 N)
+    n = len(Q)
+    assert abs(np.trace(S) - np.trace(Q)) / n < 5 * math.sqrt(2 * np.sum(Q * Q) / N) / n
+
+
+# ------------------------------------------------------------------------------------------- the laws on it
+
+
+def _config(tmp_path, overrides):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[f"sim.cache_dir={tmp_path}", "sim.progress=false", *T4,
+                                                       *overrides])
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def _law(tmp_path, name, *overrides):
+    run = parse_config(_config(tmp_path, [f"controller={name}", *overrides]))
+    system = build_system(run)
+    return system, build_controller(system, run.controller, cache_dir=run.sim.cache_dir)
+
+
+def test_default_model_is_frozen_flow_and_shared(tmp_path):
+    cfg = _config(tmp_path, [])
+    assert cfg["model"] == {"ar1": 0.999, "driving_noise": "frozen_flow", "horizon": 20}
+    laws = {name: _law(tmp_path, name)[1] for name in ("kf", "etkf", "letkf")}
+    Q = laws["kf"].model.driving_covariance()
+    for name in ("etkf", "letkf"):
+        assert laws[name].a == laws["kf"].a == 0.999
+        torch.testing.assert_close(laws[name].model.driving_covariance(), Q, rtol=1e-12, atol=0)
+    assert laws["kf"].summary()["driving_noise"] == "frozen_flow"
+    # the paper's experiments pin the paper's AR1 model: Q = (1 - a^2) Sigma_phi
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        paper = OmegaConf.to_container(compose(config_name="config", overrides=["experiment=paper_8m"]), resolve=True)
+    assert paper["model"]["driving_noise"] == "ar1" and paper["model"]["ar1"] == 0.995
+
+
+def test_kf_gain_is_scipy_dare_of_the_frozen_flow_model(tmp_path):
+    system, kf = _law(tmp_path, "kf", "model.ar1=0.99")
+    a = kf.a
+    Q = _q_matrix(system.geometry)
+    assert np.abs(kf.model.driving_covariance().numpy() - Q).max() < 1e-9 * np.abs(Q).max()
+    D = system.fried.dense().numpy()
+    p, n = D.shape
+    I, Z = np.eye(n), np.zeros((n, n))
+    A1 = np.block([[a * I, Z], [I, Z]])
+    C = np.hstack([np.zeros((p, n)), D])
+    R = system.noise_variance * np.eye(p)
+    S = scipy.linalg.solve_discrete_are(A1.T, C.T, np.block([[Q, Z], [Z, Z]]), R)
+    H = S @ C.T @ np.linalg.inv(C @ S @ C.T + R)
+    ref = A1 @ H
+    assert np.linalg.norm(kf.A1H.numpy() - ref) < 1e-8 * np.linalg.norm(ref)
+    assert np.linalg.norm(kf.P.numpy() - S[n:, n:]) < 1e-8 * np.linalg.norm(S[n:, n:])
+
+
+def test_kf_retune_follows_the_wind(tmp_path):
+    """A wind scale of 1.5 re-solves for Q of the 1.5x faster layers (a unchanged); the gain equals that of a KF
+    configured with those speeds. Within retune_tolerance nothing is re-solved."""
+    _, kf = _law(tmp_path, "kf", "controller.mode=retune")
+    before = kf.A1H.clone()
+    kf.turbulence_changed({"r0": R0, "wind_scale": 1.01})
+    assert kf.summary()["retunes"] == 0
+    kf.turbulence_changed({"r0": R0, "wind_scale": 1.5})
+    assert kf.summary()["retunes"] == 1 and kf.a == 0.999
+    fast = [f"atmosphere.speeds=[{', '.join(str(1.5 * v) for v in SPEEDS)}]"]
+    _, direct = _law(tmp_path, "kf", *fast)
+    assert float((kf.A1H - direct.A1H).abs().max() / direct.A1H.abs().max()) < 1e-8
+    assert float((kf.A1H - before).abs().max() / before.abs().max()) > 1e-3
+
+
+def test_ensemble_driving_noise_follows_the_wind(tmp_path):
+    _, etkf = _law(tmp_path, "etkf")
+    etkf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5})
+    fast = [f"atmosphere.speeds=[{', '.join(str(1.5 * v) for v in SPEEDS)}]", "atmosphere.r0=0.35"]
+    _, direct = _law(tmp_path, "etkf", *fast)
+    torch.testing.assert_close(etkf.model.driving_covariance(), direct.model.driving_covariance(),
+                               rtol=1e-10, atol=0)
+
+
+@pytest.mark.parametrize("override, field", [
+    ("model.driving_noise=fourier", "controller.driving_noise"),
+    ("model.horizon=0", "controller.horizon"),
+    ("model.horizon=2.5", "controller.horizon"),
+    ("model.ar1=1.0", "controller.ar1"),
+])
+def test_bad_model_values_name_the_field(tmp_path, override, field):
+    for name in ("kf", "etkf"):
+        with pytest.raises(ConfigError, match=f"^{field}"):
+            _law(tmp_path, name, override)
