@@ -11,8 +11,8 @@ import glob
 import json
 import os
 
-COLUMNS = ("telescope", "noise_variance", "controller", "members", "piston", "gain", "ar1", "steps",
-           "coherent_energy", "residual_variance", "ms_per_step")
+COLUMNS = ("telescope", "noise_variance", "controller", "members", "piston", "gain", "ar1", "driving_noise", "seed",
+           "steps", "coherent_energy", "residual_variance", "ms_per_step")
 
 
 def load(paths: list[str]) -> list[dict]:

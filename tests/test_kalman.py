@@ -231,17 +231,19 @@ def _error_trace_sd(Sa, F, n_steps, chains):
     return math.sqrt(2.0 * total / (n_steps * chains))
 
 
-@pytest.fixture(scope="module")
-def lg_run(system):
+@pytest.fixture(scope="module", params=["ar1", "frozen_flow"])
+def lg_run(system, request):
     """Simulate phi_{k+1} = a phi_k + v_k from the stationary law, y_k = D phi_{k-1} + w_k; run an independent
     reimplementation (the oracle) of the prediction recursion on CHAINS chains, the real KalmanFilter on chain 0
     (fed y_k - M_int u_{k-2}) and the integrators phi_hat_{k+1} = phi_hat_k + g Rec (y_k - D phi_hat_{k-1}) on
     INT_CHAINS chains. The oracle's matrices come from numpy / scipy, the loop runs in float64 torch."""
     a = A_SIM
-    kf = KalmanFilter(system, _kf_cfg(ar1=a))
+    kf = KalmanFilter(system, _kf_cfg(ar1=a, driving_noise=request.param))
     D = kf.D.numpy()
     p, n = D.shape
-    Sigma = kf.model.sigma.covariance.numpy()
+    # both models are x_{k+1} = a x_k + v, Cov v = Q: with Sigma = Q / (1 - a^2) (the stationary covariance;
+    # Sigma_phi itself for ar1) every formula below holds for either
+    Sigma = kf.model.driving_covariance().numpy() / (1 - a * a)
     r = system.noise_variance
     A1, C, _, _ = _augmented(a, D, Sigma, r)
     Sa, H = _scipy_sigma_gain(a, D, Sigma, r)

@@ -48,7 +48,8 @@ def _psd_quadrature(dy, dx, horizon, f_max=60.0, df=2e-3, n_theta=256):
         sy, sx = horizon * v * DT * math.sin(t), horizon * v * DT * math.cos(t)
         filt += frac * 2.0 * (1.0 - np.cos(2 * math.pi * (fy * sy + fx * sx)))
     w = von_karman_psd(f, R0, L0)[:, None]
-    value = float(np.sum(w * filt * np.cos(2 * math.pi * (fy * dy + fx * dx)) * f[:, None]) * df * (2 * math.pi / n_theta))
+    weights = f[:, None] * df * (2 * math.pi / n_theta)
+    value = float(np.sum(w * filt * np.cos(2 * math.pi * (fy * dy + fx * dx)) * weights))
     if dy == 0 and dx == 0:
         c = von_karman_psd(1.0, R0, 1e12)                      # c r0^(-5/3) (L0 -> inf: the power law)
         value += 4 * math.pi * c * 0.6 * f_max ** (-5.0 / 3.0)

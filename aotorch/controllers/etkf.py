@@ -10,8 +10,8 @@ from ..linalg import etkf_analysis
 from .ar1 import TurbulenceModel
 from .base import Controller, DivergenceError, PseudoOpenLoop
 
-ENSEMBLE_FIELDS = ["name", "members", "ar1", "driving_noise", "horizon", "inflation", "model_noise", "collapse_ratio", "divergence_ratio",
-                   "sampler", "noise_localisation"]
+ENSEMBLE_FIELDS = ["name", "members", "ar1", "driving_noise", "horizon", "inflation", "model_noise",
+                   "collapse_ratio", "divergence_ratio", "sampler", "noise_localisation"]
 
 
 class ETKF(Controller):
@@ -30,11 +30,11 @@ class ETKF(Controller):
     observed block, applies it to phi_{k-1}, and sets phi_k^a = a T(phi_{k-1}) + V_{k-1}: the sampled,
     spurious cross-covariance between V_{k-1} and the slopes is replaced by its true value 0 (a Schur
     localisation in time). With ``false`` the transform is applied to the whole x (the textbook augmented
-    update), whose spurious V-slope correlations degrade small ensembles (8 m, m = 64, a = 0.995: 1.72 rad^2
-    instead of 0.61) and make the mean error grow exponentially at a = 0.98 (see the README).
+    update), whose spurious V-slope correlations degrade small ensembles (8 m, model=ar1, m = 64, a = 0.995:
+    1.72 rad^2 instead of 0.61) and make the mean error grow exponentially at a = 0.98 (see the README).
 
-    Config: ``members`` m >= 2, ``ar1`` a, ``driving_noise`` / ``horizon`` (Q), ``inflation`` rho >= 1, ``model_noise`` (rad^2 added to R),
-    ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see CirculantSampler). Divergence is checked at each log
+    Config: ``members`` m >= 2, ``ar1`` a, ``driving_noise`` / ``horizon`` (Q), ``inflation`` rho >= 1,
+    ``model_noise`` (rad^2 added to R), ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see CirculantSampler). Divergence is checked at each log
     interval (no per-frame host sync): the run stops with DivergenceError when the ensemble is not finite, when
     its spread falls below ``collapse_ratio`` times its initial value, or when the innovation RMS exceeds
     ``divergence_ratio`` times what the ensemble itself predicts, sqrt(mean var(HX) + R) (a filter that has lost

@@ -1,4 +1,4 @@
-"""The stationary Kalman filter (KF): the optimal reference for the AR1 model of :mod:`.ar1`."""
+"""The stationary Kalman filter (KF): the optimal reference for the linear turbulence model of :mod:`.ar1`."""
 from __future__ import annotations
 
 import json
@@ -52,7 +52,8 @@ class KalmanFilter(Controller):
     actuators), shared with the ensemble laws. Per step only matrix-vector work.
     The gain is cached on disk (``sim.cache_dir``) under a hash of everything it depends on.
 
-    Config: ``ar1`` (a), ``driving_noise`` and ``horizon`` (Q, see :class:`.ar1.TurbulenceModel`), ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),
+    Config: ``ar1`` (a), ``driving_noise`` and ``horizon`` (Q, see :class:`.ar1.TurbulenceModel`),
+    ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),
     ``mode`` (``stale``: keep the initial gain when the turbulence changes; ``retune``: re-solve the Riccati
     equation for the new r0 / wind, see :meth:`turbulence_changed`), ``retune_tolerance``, ``tol``, ``max_iter``
     of the doubling solver.
