@@ -114,12 +114,10 @@ class CirculantSampler:
             self.T, lam = T, torus_eigenvalues(T, geometry.pitch, fn)
         self.clipped_fraction = float(np.clip(-lam, 0.0, None).sum() / np.abs(lam).sum())
         lam = np.clip(lam, 0.0, None)
-        c_emb = np.fft.ifft2(lam).real                             # covariance of the embedding (== c if lam >= 0)
-        rc = geometry.actuator_rc
-        dr = (rc[:, None, 0] - rc[None, :, 0]) % self.T
-        dc = (rc[:, None, 1] - rc[None, :, 1]) % self.T
+        self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
+        rc = self._rc = geometry.actuator_rc
         self.L0 = float(L0)
-        self.covariance = torch.as_tensor(c_emb[dr, dc], device=device, dtype=dtype)      # [n_act, n_act]
+        self._covariance = None
         self._sqrt_lam = torch.as_tensor(np.sqrt(lam / self.T ** 2), device=device,
                                          dtype=torch.float64 if dtype == torch.float64 else torch.float32)
         self._flat = torch.as_tensor(rc[:, 0] * self.T + rc[:, 1], device=device)
@@ -134,6 +132,17 @@ class CirculantSampler:
             jitter = 1e-12 * float(self.covariance.diagonal().mean())
             eye = torch.eye(n, device=device, dtype=torch.float64)
             self._chol = torch.linalg.cholesky(self.covariance.double() + jitter * eye).to(dtype)
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        """The exact covariance of the draws between the actuators [n_act, n_act] (built on first use: the FFT
+        draws do not need it, so a rebuilt sampler during a wind ramp costs one T x T FFT)."""
+        if self._covariance is None:
+            rc = self._rc
+            dr = (rc[:, None, 0] - rc[None, :, 0]) % self.T
+            dc = (rc[:, None, 1] - rc[None, :, 1]) % self.T
+            self._covariance = torch.as_tensor(self._c_emb[dr, dc], device=self.device, dtype=self.dtype)
+        return self._covariance
 
     def sample(self, m: int, generator: torch.Generator) -> torch.Tensor:
         """m independent draws of N(0, covariance) -> [n_act, m]."""
