@@ -6,6 +6,7 @@ import sys
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import InterpolationResolutionError
 
 from .config import ConfigError
 from .linalg import RiccatiError
@@ -17,6 +18,9 @@ from .run import run_experiment
 def main(cfg: DictConfig) -> float:
     try:
         summary = run_experiment(OmegaConf.to_container(cfg, resolve=True), HydraConfig.get().runtime.output_dir)
+    except InterpolationResolutionError as err:      # e.g. ~model: the controller reads ${model.ar1}
+        print(f"aotorch: error: {str(err).splitlines()[0]}", file=sys.stderr)
+        sys.exit(2)
     except (ConfigError, RiccatiError, DivergenceError) as err:
         print(f"aotorch: error: {err}", file=sys.stderr)
         sys.exit(2)

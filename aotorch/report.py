@@ -26,19 +26,31 @@ def load(paths: list[str]) -> list[dict]:
     return rows
 
 
+def _model(r: dict):
+    """The turbulence model of a Kalman-type run (None for laws without one, e.g. the integrator)."""
+    return (r["driving_noise"], r.get("ar1"), r.get("horizon")) if "driving_noise" in r else None
+
+
 def with_loss(rows: list[dict], reference: str) -> list[dict]:
-    """Add ``loss_vs_<reference>`` = (E_ref - E) / E_ref for runs sharing telescope, noise and seed, where
-    exactly one reference run has that key (a sweep of the reference itself gets no loss column)."""
+    """Add ``loss_vs_<reference>`` = (E_ref - E) / E_ref for runs sharing telescope, noise, seed and turbulence
+    model (driving_noise, ar1, horizon), where exactly one reference run has that key (a sweep of the reference
+    itself gets no loss column). A law without a model (integrator) is compared when exactly one reference
+    model ran on its telescope, noise and seed."""
     refs, seen = {}, set()
     for r in rows:
         if r["controller"] == reference and "coherent_energy" in r:
-            key = (r["telescope"], r.get("noise_variance"), r["seed"])
+            key = (r["telescope"], r.get("noise_variance"), r["seed"], _model(r))
             if key in refs:
                 seen.add(key)
             refs[key] = r["coherent_energy"]
     refs = {k: v for k, v in refs.items() if k not in seen}
     for r in rows:
-        e_ref = refs.get((r["telescope"], r.get("noise_variance"), r["seed"]))
+        base = (r["telescope"], r.get("noise_variance"), r["seed"])
+        if _model(r) is None:
+            matches = [v for k, v in refs.items() if k[:3] == base]
+            e_ref = matches[0] if len(matches) == 1 else None
+        else:
+            e_ref = refs.get(base + (_model(r),))
         if e_ref and "coherent_energy" in r:
             r[f"loss_vs_{reference}"] = (e_ref - r["coherent_energy"]) / e_ref
     return rows

@@ -752,15 +752,18 @@ def test_non_finite_ensemble_is_detected(configs):
         ctrl.scalars()
 
 
-def test_normal_run_does_not_raise(configs):
-    # the paper's AR1 model: with frozen_flow's small driving noise a 16-member global ETKF converges more slowly
-    ctrl = make(configs, "etkf", SYS_8M, members=16, collapse_ratio=1e-9, driving_noise="ar1", ar1=0.995)
+@pytest.mark.parametrize("model, bound", [("ar1", 0.2), ("frozen_flow", 0.6)])
+def test_normal_run_does_not_raise(configs, model, bound):
+    """Both models: no false divergence alarm, and the loop corrects (frozen_flow's small driving noise makes a
+    16-member global ETKF converge more slowly: residual about 0.4 of open loop over frames 100-200, 0.21 for ar1)."""
+    a = {"ar1": 0.995, "frozen_flow": 0.999}[model]
+    ctrl = make(configs, "etkf", SYS_8M, members=16, collapse_ratio=1e-9, driving_noise=model, ar1=a)
     log = _Log()
     result = run_loop(ctrl.system, ctrl, 200, seed=0, log_interval=20, logger=log)
     assert len(log.scalars) == 10
     assert all(math.isfinite(v["spread"]) and v["spread"] > 0 and v["innovation_ratio"] < 100
                for _, v in log.scalars)
-    assert float(result.sigma2[100:].mean()) < 0.2 * float(result.open_loop[100:].mean())
+    assert float(result.sigma2[100:].mean()) < bound * float(result.open_loop[100:].mean())
 
 
 # ---------------------------------------------------------------------------------------------------- 8. config

@@ -202,3 +202,80 @@ def test_bad_model_values_name_the_field(tmp_path, override, field):
     for name in ("kf", "etkf"):
         with pytest.raises(ConfigError, match=f"^{field}"):
             _law(tmp_path, name, override)
+
+
+@pytest.mark.parametrize("direction", [0.0, 90.0])
+def test_increment_axis_is_that_of_the_simulated_flow(tmp_path, direction):
+    """One layer at 15 m/s through the real FrozenFlowAtmosphere (600 frames at 8 m): the correlation of the
+    20-frame increments between neighbouring actuators along and across the wind is the model's (within 0.1;
+    measured 0.03-0.07 above it, the simulator's sub-pixel smoothing),
+    and far from the model with the axes swapped (along 0.42 vs across 0.68)."""
+    run = parse_config(_config8(tmp_path, direction))
+    system = build_system(run)
+    g = system.geometry
+    phase = torch.stack([system.wfs.actuator_phase(system.atmosphere.step()) for _ in range(600)]).double().numpy()
+    inc = phase[20:] - phase[:-20]
+    grid = g.actuator_index_grid
+
+    def corr(dr, dc):
+        a, b = grid[:grid.shape[0] - dr, :grid.shape[1] - dc], grid[dr:, dc:]
+        keep = (a >= 0) & (b >= 0)
+        return float(np.mean(inc[:, a[keep]] * inc[:, b[keep]])) / float(np.mean(inc ** 2))
+
+    fn = frozen_flow_increment_fn(R0, L0, [15.0], [direction], [1.0], DT, 20)
+    q0 = float(fn(np.array(0.0), np.array(0.0)))
+    model = lambda dr, dc: float(fn(np.array(dr * g.pitch), np.array(dc * g.pitch))) / q0  # noqa: E731
+    for dr, dc in ((0, 1), (1, 0)):
+        assert abs(corr(dr, dc) - model(dr, dc)) < 0.1, (dr, dc, corr(dr, dc), model(dr, dc))
+        assert abs(corr(dr, dc) - model(dc, dr)) > 0.15                  # the swapped axes are told apart
+
+
+def _config8(tmp_path, direction):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[
+            f"sim.cache_dir={tmp_path}", "sim.steps=600", "atmosphere.speeds=[15.0]",
+            f"atmosphere.directions=[{direction}]", "atmosphere.fractions=[1.0]"])
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def test_static_atmosphere_needs_the_ar1_model(tmp_path):
+    for name in ("kf", "etkf"):
+        with pytest.raises(ConfigError, match=r"^model.driving_noise: frozen_flow needs a moving layer"):
+            _law(tmp_path, name, "atmosphere.speeds=[0.0, 0.0, 0.0]")
+    _, kf = _law(tmp_path, "kf", "atmosphere.speeds=[0.0, 0.0, 0.0]", "model=ar1")      # the AR1 law is fine
+    assert torch.isfinite(kf.A1H).all()
+
+
+def test_bad_model_value_names_the_model_group(tmp_path):
+    with pytest.raises(ConfigError, match=r"^controller.horizon: .*\(default: model.horizon\)$"):
+        _law(tmp_path, "kf", "model.horizon=0")
+
+
+def test_wind_ramp_rebuilds_the_sampler_in_one_percent_steps(tmp_path, monkeypatch):
+    """A 500-frame ramp of the wind from 1 to 1.5 rebuilds the frozen-flow Q ~ log(1.5) / log(1.01) = 41 times,
+    and the Q in force stays within 1 % of the wind's."""
+    _, etkf = _law(tmp_path, "etkf")
+    model = etkf.model
+    calls = []
+    original = model._driving_sampler
+    monkeypatch.setattr(model, "_driving_sampler", lambda w: calls.append(w) or original(w))
+    for k in range(501):
+        w = 1.0 + 0.5 * k / 500
+        etkf.turbulence_changed({"r0": R0, "wind_scale": w})
+        assert abs(model.wind_scale / w - 1) <= model.WIND_STEP + 1e-12
+    assert 35 <= len(calls) <= 45, len(calls)
+
+
+def test_reset_restores_the_configured_model(tmp_path):
+    _, kf = _law(tmp_path, "kf", "controller.mode=retune")
+    before = kf.A1H.clone()
+    kf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5})
+    assert float((kf.A1H - before).abs().max()) > 0
+    kf.reset()
+    torch.testing.assert_close(kf.A1H, before, rtol=1e-12, atol=0)
+    _, etkf = _law(tmp_path, "etkf")
+    Q0 = etkf.model.driving_covariance().clone()
+    etkf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5})
+    etkf.reset()
+    assert etkf.model.wind_scale == 1.0 and etkf.model.scale == 1.0
+    torch.testing.assert_close(etkf.model.driving_covariance(), Q0, rtol=0, atol=0)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..atmosphere import fft_size, von_karman_covariance
-from ..config import choice, number, require
+from ..config import ConfigError, choice, number, require
 from ..geometry import Geometry
 
 
@@ -42,9 +42,10 @@ def frozen_flow_increment_fn(r0: float, L0: float, speeds, directions_deg, fract
 
     B the Von Karman covariance at the total r0, f_l the layers' Cn2 fractions, N = ``horizon`` (frames) and w the
     wind scale. For frozen flow phi_{k+N}(x) = sum_l sqrt(f_l) phi_l(x - N s_l), so N Q is exactly the covariance of
-    the N-frame increment phi_{k+N} - phi_k (layers independent): a random walk driven by Q has the true
-    N-frame increments. Unlike (1 - a^2) Sigma_phi, whose spectrum is that of the phase (k^{-11/3}), its spectrum
-    2 (1 - cos(N k.s)) W(k) / N puts the change where frozen flow puts it (high spatial frequencies move fastest).
+    the N-frame increment phi_{k+N} - phi_k (layers independent): a random walk driven by Q (a = 1) has the true
+    N-frame increments (with a = 0.999 and N = 20 about 1 % fewer). Unlike (1 - a^2) Sigma_phi, whose spectrum is
+    that of the phase (f^{-11/3}), its spectrum sum_l f_l 2 (1 - cos(2 pi N f.s_l)) W(f) / N puts the change where
+    frozen flow puts it (high spatial frequencies move fastest).
     """
     layers = []
     for v, th, f in zip(speeds, directions_deg, fractions):
@@ -112,7 +113,7 @@ class CirculantSampler:
             self.T, lam = torus_size(geometry.n_subaps + 1, geometry.pitch, L0, fn)
         else:
             self.T, lam = T, torus_eigenvalues(T, geometry.pitch, fn)
-        self.clipped_fraction = float(np.clip(-lam, 0.0, None).sum() / np.abs(lam).sum())
+        self.clipped_fraction = float(np.clip(-lam, 0.0, None).sum() / max(np.abs(lam).sum(), np.finfo(float).tiny))
         lam = np.clip(lam, 0.0, None)
         self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
         rc = self._rc = geometry.actuator_rc
@@ -187,17 +188,25 @@ class TurbulenceModel:
     ``driving`` (sampler of Q / scale; Q itself is :meth:`driving_covariance`).
     """
 
+    WIND_STEP = 0.01       # the frozen-flow Q follows the wind in steps of 1 % (a ramp rebuilds ~40, not 500, times)
+
     def __init__(self, system, cfg: Mapping[str, Any], device, dtype, method: str = "auto"):
-        self.a0 = self.a = parse_ar1(cfg)
-        self.kind = choice(cfg, "driving_noise", "controller", DRIVING_NOISE)
-        self.horizon = number(cfg, "horizon", "controller", int, lo=1)
+        try:
+            self.a0 = self.a = parse_ar1(cfg)
+            self.kind = choice(cfg, "driving_noise", "controller", DRIVING_NOISE)
+            self.horizon = number(cfg, "horizon", "controller", int, lo=1)
+        except ConfigError as err:          # the yaml default comes from the shared model group
+            raise ConfigError(f"{err} (default: model.{str(err).split(':')[0].split('.')[-1]})") from None
         atm = system.config.atmosphere
+        require(self.kind != "frozen_flow" or any(v * f > 0 for v, f in zip(atm.speeds, atm.fractions)),
+                "model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a fraction > 0); "
+                "a static atmosphere has Q = 0: use model=ar1")
         self.atm, self.geometry = atm, system.geometry
         self.device, self.dtype, self.method = device, dtype, method
         self.r0_model = atm.r0
         self.sigma = VonKarmanSampler(system.geometry, atm.r0, atm.L0, device, dtype, method)
         self.scale, self.wind_scale = 1.0, 1.0
-        self.driving = self._driving_sampler(1.0)
+        self.driving = self.driving0 = self._driving_sampler(1.0)
 
     def _driving_sampler(self, wind_scale: float) -> CirculantSampler:
         if self.kind == "ar1":
@@ -205,7 +214,11 @@ class TurbulenceModel:
         atm = self.atm
         fn = frozen_flow_increment_fn(atm.r0, atm.L0, atm.speeds, atm.directions, atm.fractions, atm.dt,
                                       self.horizon, wind_scale)
-        return CirculantSampler(self.geometry, fn, atm.L0, self.device, self.dtype, self.method, T=self.sigma.T)
+        return CirculantSampler(self.geometry, fn, atm.L0, self.device, self.dtype, self.method)
+
+    def reset(self) -> None:
+        """Back to the model of the configured (initial) turbulence."""
+        self.a, self.scale, self.wind_scale, self.driving = self.a0, 1.0, 1.0, self.driving0
 
     @property
     def driving_factor(self) -> float:
@@ -248,11 +261,17 @@ class TurbulenceModel:
         return abs(scale / self.scale - 1) > tolerance or abs(rate - 1) > tolerance
 
     def update(self, params: Mapping[str, float]) -> None:
-        """Put the model for ``params`` in force (frozen_flow: a new Q sampler when the wind changed)."""
+        """Put the model for ``params`` in force. frozen_flow: a new Q sampler once the wind moved by more than
+        WIND_STEP (relative) from the one in force (``wind_scale`` is the wind of the Q in force)."""
         a, scale, w = self.target(params)
-        if self.kind == "frozen_flow" and w != self.wind_scale:
-            self.driving = self._driving_sampler(w)
-        self.a, self.scale, self.wind_scale = a, scale, w
+        if self.kind == "frozen_flow":
+            if w == 1.0:
+                self.driving, self.wind_scale = self.driving0, 1.0
+            elif abs(w / self.wind_scale - 1) > self.WIND_STEP:
+                self.driving, self.wind_scale = self._driving_sampler(w), w
+        else:
+            self.wind_scale = w
+        self.a, self.scale = a, scale
 
     def summary(self) -> dict:
         return {"ar1": self.a0, "driving_noise": self.kind, "horizon": self.horizon,

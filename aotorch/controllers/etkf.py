@@ -75,6 +75,7 @@ class ETKF(Controller):
 
     def reset(self) -> None:
         """Initial ensemble: phi_{-1} ~ N(0, s Sigma_phi) (the turbulence's law), phi_0 = a phi_{-1} + V."""
+        self.model.reset()
         self.generator.manual_seed(self.seed + 7_919)
         prev = self.model.sigma.sample(self.m, self.generator) * math.sqrt(self.model.scale)
         self.X = torch.cat([self._forecast(prev), prev], dim=0)

@@ -109,6 +109,11 @@ class KalmanFilter(Controller):
         self.A1H = torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt)
 
     def reset(self) -> None:
+        """Zero state; a retuned filter goes back to the gain of the configured turbulence (from the cache)."""
+        m = self.model
+        if (m.a, m.scale, m.wind_scale) != (m.a0, 1.0, 1.0):
+            m.reset()
+            self._set_gain()
         self.x = torch.zeros(2 * self.n_act, device=self.system.device, dtype=self.system.dtype)
         self.pol.reset()
         self.innovation_rms = torch.zeros((), device=self.system.device, dtype=self.system.dtype)
