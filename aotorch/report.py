@@ -1,8 +1,8 @@
 """Tables from finished runs: ``python -m aotorch.report DIR [--by key,key] [--reference kf]``.
 
 Collects every summary.json under DIR (a Hydra multirun folder, or several), prints one markdown row per run
-sorted by the ``--by`` keys, and, when runs of the reference law exist with the same telescope, noise and
-seed, the loss of coherent energy against it, (E_ref - E) / E_ref, as in the paper's figures 2 and 3.
+sorted by the ``--by`` keys, and, when runs of the reference law exist with the same telescope, noise, seed
+and turbulence model, the loss of coherent energy against it, (E_ref - E) / E_ref, as in the paper's figures 2 and 3.
 """
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def table(rows: list[dict], columns) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m aotorch.report", description=__doc__.split("\n")[0])
     ap.add_argument("paths", nargs="+", help="folders searched recursively for summary.json")
-    ap.add_argument("--by", default="telescope,noise_variance,controller,members,gain,ar1")
+    ap.add_argument("--by", default="telescope,noise_variance,driving_noise,controller,members,gain,ar1")
     ap.add_argument("--reference", default="kf", help="law the losses are measured against")
     args = ap.parse_args(argv)
     rows = load(args.paths)

@@ -122,9 +122,9 @@ def test_increment_sampler_draws(geom8):
 # ------------------------------------------------------------------------------------------- the laws on it
 
 
-def _config(tmp_path, overrides):
+def _config(tmp_path, overrides, telescope=tuple(T4)):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[f"sim.cache_dir={tmp_path}", "sim.progress=false", *T4,
+        cfg = compose(config_name="config", overrides=[f"sim.cache_dir={tmp_path}", "sim.progress=false", *telescope,
                                                        *overrides])
     return OmegaConf.to_container(cfg, resolve=True)
 
@@ -210,7 +210,9 @@ def test_increment_axis_is_that_of_the_simulated_flow(tmp_path, direction):
     20-frame increments between neighbouring actuators along and across the wind is the model's (within 0.1;
     measured 0.03-0.07 above it, the simulator's sub-pixel smoothing),
     and far from the model with the axes swapped (along 0.42 vs across 0.68)."""
-    run = parse_config(_config8(tmp_path, direction))
+    run = parse_config(_config(tmp_path, ["sim.steps=600", "atmosphere.speeds=[15.0]",
+                                          f"atmosphere.directions=[{direction}]", "atmosphere.fractions=[1.0]"],
+                               telescope=()))
     system = build_system(run)
     g = system.geometry
     phase = torch.stack([system.wfs.actuator_phase(system.atmosphere.step()) for _ in range(600)]).double().numpy()
@@ -228,14 +230,6 @@ def test_increment_axis_is_that_of_the_simulated_flow(tmp_path, direction):
     for dr, dc in ((0, 1), (1, 0)):
         assert abs(corr(dr, dc) - model(dr, dc)) < 0.1, (dr, dc, corr(dr, dc), model(dr, dc))
         assert abs(corr(dr, dc) - model(dc, dr)) > 0.15                  # the swapped axes are told apart
-
-
-def _config8(tmp_path, direction):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[
-            f"sim.cache_dir={tmp_path}", "sim.steps=600", "atmosphere.speeds=[15.0]",
-            f"atmosphere.directions=[{direction}]", "atmosphere.fractions=[1.0]"])
-    return OmegaConf.to_container(cfg, resolve=True)
 
 
 def test_static_atmosphere_needs_the_ar1_model(tmp_path):

@@ -117,7 +117,6 @@ class CirculantSampler:
         lam = np.clip(lam, 0.0, None)
         self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
         rc = self._rc = geometry.actuator_rc
-        self.L0 = float(L0)
         self._covariance = None
         self._sqrt_lam = torch.as_tensor(np.sqrt(lam / self.T ** 2), device=device,
                                          dtype=torch.float64 if dtype == torch.float64 else torch.float32)
@@ -162,7 +161,6 @@ class VonKarmanSampler(CirculantSampler):
 
     def __init__(self, geometry: Geometry, r0: float, L0: float, device, dtype, method: str = "auto"):
         super().__init__(geometry, von_karman_fn(r0, L0), L0, device, dtype, method)
-        self.r0 = float(r0)
 
 
 def parse_ar1(cfg: Mapping[str, Any]) -> float:
@@ -171,6 +169,14 @@ def parse_ar1(cfg: Mapping[str, Any]) -> float:
 
 
 DRIVING_NOISE = ("ar1", "frozen_flow")
+
+
+def _from_model_group(key: str, read):
+    """read() a controller field whose yaml default is ``model.<key>``; its ConfigError says so."""
+    try:
+        return read()
+    except ConfigError as err:
+        raise ConfigError(f"{err} (default: model.{key})") from None
 
 
 class TurbulenceModel:
@@ -191,12 +197,10 @@ class TurbulenceModel:
     WIND_STEP = 0.01       # the frozen-flow Q follows the wind in steps of 1 % (a ramp rebuilds ~40, not 500, times)
 
     def __init__(self, system, cfg: Mapping[str, Any], device, dtype, method: str = "auto"):
-        try:
-            self.a0 = self.a = parse_ar1(cfg)
-            self.kind = choice(cfg, "driving_noise", "controller", DRIVING_NOISE)
-            self.horizon = number(cfg, "horizon", "controller", int, lo=1)
-        except ConfigError as err:          # the yaml default comes from the shared model group
-            raise ConfigError(f"{err} (default: model.{str(err).split(':')[0].split('.')[-1]})") from None
+        self.a0 = self.a = _from_model_group("ar1", lambda: parse_ar1(cfg))
+        self.kind = _from_model_group("driving_noise",
+                                      lambda: choice(cfg, "driving_noise", "controller", DRIVING_NOISE))
+        self.horizon = _from_model_group("horizon", lambda: number(cfg, "horizon", "controller", int, lo=1))
         atm = system.config.atmosphere
         require(self.kind != "frozen_flow" or any(v * f > 0 for v, f in zip(atm.speeds, atm.fractions)),
                 "model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a fraction > 0); "
@@ -216,9 +220,11 @@ class TurbulenceModel:
                                       self.horizon, wind_scale)
         return CirculantSampler(self.geometry, fn, atm.L0, self.device, self.dtype, self.method)
 
-    def reset(self) -> None:
-        """Back to the model of the configured (initial) turbulence."""
+    def reset(self) -> bool:
+        """Back to the model of the configured (initial) turbulence; True when that changed (a, Q)."""
+        changed = (self.a, self.scale, self.wind_scale) != (self.a0, 1.0, 1.0)
         self.a, self.scale, self.wind_scale, self.driving = self.a0, 1.0, 1.0, self.driving0
+        return changed
 
     @property
     def driving_factor(self) -> float:
@@ -275,5 +281,4 @@ class TurbulenceModel:
 
     def summary(self) -> dict:
         return {"ar1": self.a0, "driving_noise": self.kind, "horizon": self.horizon,
-                "sampler": self.sigma.method, "sampler_torus": self.sigma.T,
                 "sampler_clipped_fraction": max(self.sigma.clipped_fraction, self.driving.clipped_fraction)}

@@ -34,11 +34,12 @@ class ETKF(Controller):
     1.72 rad^2 instead of 0.61) and make the mean error grow exponentially at a = 0.98 (see the README).
 
     Config: ``members`` m >= 2, ``ar1`` a, ``driving_noise`` / ``horizon`` (Q), ``inflation`` rho >= 1,
-    ``model_noise`` (rad^2 added to R), ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see CirculantSampler). Divergence is checked at each log
-    interval (no per-frame host sync): the run stops with DivergenceError when the ensemble is not finite, when
-    its spread falls below ``collapse_ratio`` times its initial value, or when the innovation RMS exceeds
-    ``divergence_ratio`` times what the ensemble itself predicts, sqrt(mean var(HX) + R) (a filter that has lost
-    the turbulence: typical of too few members without localisation).
+    ``model_noise`` (rad^2 added to R), ``sampler`` (``auto`` | ``fft`` | ``cholesky``, see CirculantSampler).
+    Divergence is checked at each log interval (no per-frame host sync): the run stops with DivergenceError
+    when the ensemble is not finite, when its spread falls below ``collapse_ratio`` times its initial value, or
+    when the innovation RMS exceeds ``divergence_ratio`` times what the ensemble itself predicts,
+    sqrt(mean var(HX) + R) (a filter that has lost the turbulence: typical of too few members without
+    localisation).
     """
 
     name = "etkf"
@@ -139,4 +140,5 @@ class ETKF(Controller):
 
     def summary(self) -> dict:
         return {"members": self.m, "inflation": self.inflation, "model_noise": self.model_noise,
-                "noise_localisation": self.noise_localisation, **self.model.summary()}
+                "noise_localisation": self.noise_localisation, "sampler": self.model.sigma.method,
+                "sampler_torus": self.model.sigma.T, **self.model.summary()}

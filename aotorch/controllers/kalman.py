@@ -67,7 +67,6 @@ class KalmanFilter(Controller):
                                            "retune_tolerance", "tol", "max_iter"])
         # the KF needs only Q, built on the CPU in float64 from the same samplers the ensembles draw from
         self.model = TurbulenceModel(system, cfg, "cpu", torch.float64, "fft")
-        self.a0 = self.model.a0
         self.model_noise = number(cfg, "model_noise", "controller", lo=0)
         self.mode = choice(cfg, "mode", "controller", ("stale", "retune"))
         self.retune_tolerance = number(cfg, "retune_tolerance", "controller", lo=0)
@@ -110,9 +109,7 @@ class KalmanFilter(Controller):
 
     def reset(self) -> None:
         """Zero state; a retuned filter goes back to the gain of the configured turbulence (from the cache)."""
-        m = self.model
-        if (m.a, m.scale, m.wind_scale) != (m.a0, 1.0, 1.0):
-            m.reset()
+        if self.model.reset():
             self._set_gain()
         self.x = torch.zeros(2 * self.n_act, device=self.system.device, dtype=self.system.dtype)
         self.pol.reset()
@@ -149,8 +146,6 @@ class KalmanFilter(Controller):
 
     def summary(self) -> dict:
         out = self.model.summary()
-        for key in ("sampler", "sampler_torus"):
-            out.pop(key)
         out.update({"riccati_s": self.riccati_s0, "riccati_cache_hit": self.cache_hit0,
                     "riccati_iterations": self.riccati_iterations, "model_noise": self.model_noise,
                     "kf_mode": self.mode, "retunes": self.retunes, "retune_s": self.retune_s})
