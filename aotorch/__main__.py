@@ -1,34 +1,68 @@
-"""``python -m aotorch``: the Hydra app (configs under conf/)."""
+"""``python -m aotorch``: the Hydra app (configs under conf/, schemas in aotorch/config.py)."""
 from __future__ import annotations
 
+import os
 import sys
+import traceback
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import InterpolationResolutionError
+from hydra.errors import HydraException
+from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
 
-from .config import ConfigError
-from .linalg import RiccatiError
+from .config import explain, parse_config
 from .controllers.base import DivergenceError
+from .linalg import RiccatiError
+from .loop import RunInterrupted
 from .run import run_experiment
+from .schema import ConfigError
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def fail(message: str, status: int = 2) -> None:
+    print(f"aotorch: error: {message}", file=sys.stderr)
+    sys.exit(status)
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
+    run_dir = HydraConfig.get().runtime.output_dir
     try:
-        summary = run_experiment(OmegaConf.to_container(cfg, resolve=True), HydraConfig.get().runtime.output_dir)
-    except InterpolationResolutionError as err:      # e.g. ~model: the controller reads ${model.ar1}
-        print(f"aotorch: error: {str(err).splitlines()[0]}", file=sys.stderr)
-        sys.exit(2)
+        summary = run_experiment(parse_config(cfg), run_dir)
     except (ConfigError, RiccatiError, DivergenceError) as err:
-        print(f"aotorch: error: {err}", file=sys.stderr)
-        sys.exit(2)
+        fail(str(err))
+    except RunInterrupted as err:
+        print(f"aotorch: interrupted at frame {err.frame} of {err.steps}; the TensorBoard file in {run_dir} holds "
+              f"frames 0-{err.logged - 1}; no summary.json", file=sys.stderr)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        print("aotorch: interrupted before the loop started; no summary.json", file=sys.stderr)
+        sys.exit(130)
+    except OSError as err:
+        fail(f"cannot write {err.filename or run_dir}: {err.strerror or err}", status=1)
     print(" ".join(f"{k}={summary[k]:.6g}" if isinstance(summary[k], float) else f"{k}={summary[k]}"
                    for k in ("telescope", "controller", "steps", "coherent_energy", "residual_variance",
                              "ms_per_step") if k in summary))
+    print(f"results: {run_dir}")
     return summary.get("coherent_energy", float("nan"))
 
 
+def cli() -> None:
+    """Run the app; composition errors (unknown keys, wrong types, bad overrides) become one line, exit 2."""
+    full_error = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    os.environ["HYDRA_FULL_ERROR"] = "1"       # let composition errors reach us instead of Hydra's report
+    try:
+        main()
+    except (HydraException, OmegaConfBaseException) as err:
+        if full_error:
+            raise
+        fail(explain(err))
+    except ValueError as err:        # Hydra's own override parsing (e.g. controller=null) raises plain ValueError
+        if full_error or "/hydra/" not in traceback.extract_tb(err.__traceback__)[-1].filename:
+            raise
+        nulls = [a.partition("=")[0] for a in sys.argv[1:] if a.endswith("=null") and "." not in a]
+        fail(f"{nulls[0]}: a config group needs one of its presets, got null" if nulls else str(err).splitlines()[0])
+
+
 if __name__ == "__main__":
-    main()
+    cli()

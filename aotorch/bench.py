@@ -10,7 +10,6 @@ reports medians, the cost-model flop counts and the achieved GFLOP/s, and ratios
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -19,10 +18,10 @@ from datetime import date
 
 import torch
 
-from .config import ConfigError, compose, parse_config
-from .controllers import build_controller
-from .run import write_json_atomic
-from .system import build_system
+from .cache import write_json_atomic
+from .config import compose, parse_config
+from .run import build_run
+from .schema import ConfigError
 
 TELESCOPES = ("8m", "16m", "40m")
 
@@ -33,7 +32,7 @@ def analysis_flops(B: int, n: int, p: int, m: int) -> float:
     return B * (2 * p * m * m + 13 * m ** 3 + 2 * p * m + 2 * m * m + 2 * n * m * m)
 
 
-def _config(telescope: str, law: str, members: int, device: str, dtype: str) -> dict:
+def _config(telescope: str, law: str, members: int, device: str, dtype: str):
     """The app's own config (conf/) for this law, with divergence checks off (random slopes are not turbulence)."""
     return compose([f"telescope={telescope}", f"controller={law}", f"controller.members={members}",
                     "controller.divergence_ratio=1e30", "controller.collapse_ratio=0", f"sim.device={device}",
@@ -57,23 +56,22 @@ def _time(fn, device: torch.device, warmup: int, repeats: int) -> list[float]:
 
 def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, warmup: int, repeats: int) -> dict:
     """Median ms of one full control step and of the analysis alone, with the cost-model flop count."""
-    run = parse_config(_config(telescope, law, members, device, dtype))
-    system = build_system(run)
-    ctrl = build_controller(system, run.controller)
-    g = system.geometry
-    gen = torch.Generator(device=system.device).manual_seed(1)
-    y = torch.randn(g.n_slopes, generator=gen, device=system.device, dtype=system.dtype)
-    step_ms = _time(lambda: ctrl.step(y), system.device, warmup, repeats)
-    X, n = ctrl.X, g.n_actuators
-    HX = system.fried.apply(X[n:])
-    analysis_ms = _time(lambda: ctrl.update(X[n:], HX, y), system.device, warmup, repeats)
+    plant = (built := build_run(parse_config(_config(telescope, law, members, device, dtype)))).system.plant
+    ctrl = built.controller
+    g = plant.geometry
+    gen = torch.Generator(device=plant.device).manual_seed(1)
+    y = torch.randn(g.n_slopes, generator=gen, device=plant.device, dtype=plant.dtype)
+    step_ms = _time(lambda: ctrl.step(y), plant.device, warmup, repeats)
+    f, n = ctrl.forecast, g.n_actuators
+    HX = plant.fried.apply(f.X[n:])
+    analysis_ms = _time(lambda: ctrl.transform(f.X[n:], HX, y, f.a), plant.device, warmup, repeats)
     if law == "letkf":
         B, n_rows, p_rows = ctrl.n_domains, ctrl.n_max // 2, ctrl.p_max
     else:
         B, n_rows, p_rows = 1, n, g.n_slopes
     flops = analysis_flops(B, n_rows, p_rows, members)
     med = statistics.median(analysis_ms)
-    return {"telescope": telescope, "law": law, "members": members, "device": str(system.device), "dtype": dtype,
+    return {"telescope": telescope, "law": law, "members": members, "device": str(plant.device), "dtype": dtype,
             "domains": B, "n_rows": n_rows, "p_rows": p_rows, "step_ms": statistics.median(step_ms),
             "analysis_ms": med, "analysis_gflop": flops / 1e9, "gflops": flops / 1e6 / med,
             "step_hz": 1e3 / statistics.median(step_ms), "repeats": repeats}

@@ -1,242 +1,316 @@
-"""The validation layer: Hydra/OmegaConf config -> typed, checked dataclasses.
+"""The config boundary: one typed schema per Hydra config group, registered in the ConfigStore.
 
-Every error a user can make raises :class:`ConfigError` with one line naming the field and what is allowed;
-``python -m aotorch`` prints that line and exits with status 2 before anything is written.
+Each field is declared once, in the schema of its group (here for telescope, atmosphere, wfs, dm, sim and model;
+in its law's module for the controller group, see :data:`aotorch.controllers.CONTROLLERS`), with its type and
+range. Hydra composes the YAML presets of ``conf/`` against these schemas, so unknown keys and wrong types stop at
+composition; :func:`parse_config` turns the composed config into dataclass instances and checks every range and
+cross-group constraint. Every error a user can make is a :class:`ConfigError` whose one line names the field;
+``python -m aotorch`` prints it as ``aotorch: error: <field>: <what is allowed, what was given>`` and exits 2.
 """
 from __future__ import annotations
 
-import math
+import dataclasses
 import os
-from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from dataclasses import dataclass, field
+from typing import Any, List, Mapping, Optional
 
 import torch
+from hydra.core.config_store import ConfigStore
+from hydra.errors import HydraException
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
+
+from .controllers import CONTROLLERS
+from .samplers import SAMPLER_METHODS
+from .schema import ConfigError, bounded, check_ranges, described, field_docs, one_of, validate
+from .system import DM_FITS
+from .turbulence_model import DRIVING_NOISE, TurbulencePrior
+from .wfs import WFS_MODELS
+
+CONF_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
 
 
-class ConfigError(ValueError):
-    """A user-facing configuration error: one line, naming the field."""
-
-
-def require(ok: bool, field: str, message: str) -> None:
-    """Raise ConfigError('field: message') unless ``ok``."""
-    if not ok:
-        raise ConfigError(f"{field}: {message}")
-
-
-def number(cfg: Mapping[str, Any], key: str, prefix: str, kind: type = float, *, lo: float | None = None,
-           hi: float | None = None, lo_open: bool = False, hi_open: bool = False) -> Any:
-    """Read cfg[key] as ``kind`` (int or float) and check lo <= value <= hi (open ends when asked)."""
-    field = f"{prefix}.{key}"
-    require(key in cfg and cfg[key] is not None, field, "is required")
-    value = cfg[key]
-    if kind is int:
-        require(isinstance(value, int) and not isinstance(value, bool), field, f"must be an integer, got {value!r}")
-    else:
-        require(isinstance(value, (int, float)) and not isinstance(value, bool), field,
-                f"must be a number, got {value!r}")
-        value = float(value)
-        require(math.isfinite(value), field, f"must be finite, got {value}")
-    rng = f"{'(' if lo_open else '['}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{')' if hi_open else ']'}"
-    if lo is not None:
-        require(value > lo if lo_open else value >= lo, field, f"must be in {rng}, got {value}")
-    if hi is not None:
-        require(value < hi if hi_open else value <= hi, field, f"must be in {rng}, got {value}")
-    return value
-
-
-def choice(cfg: Mapping[str, Any], key: str, prefix: str, allowed: tuple[str, ...]) -> str:
-    value = cfg.get(key)
-    require(isinstance(value, str) and value in allowed, f"{prefix}.{key}",
-            f"must be one of {', '.join(allowed)}, got {value!r}")
-    return value
-
-
-def reject_unknown(cfg: Mapping[str, Any], prefix: str, known) -> None:
-    """Typos in field names fail loudly instead of being ignored."""
-    extra = sorted(set(cfg) - set(known))
-    require(not extra, f"{prefix}.{extra[0] if extra else ''}", f"unknown field; allowed: {', '.join(sorted(known))}")
-
-
-@dataclass(frozen=True)
+@dataclass
 class TelescopeConfig:
-    name: str
-    diameter: float
-    n_subaps: int
-    pixels_per_subap: int
-    transmission_threshold: float
-    domains_per_side: int | None = None
-    domain_margin: int | None = None
-    domain_min_actuators: int | None = None
-    dm_fit: str | None = None
+    """``telescope=8m|16m|40m``: the pupil, the Shack-Hartmann and the presets of the laws on this telescope."""
 
-    @classmethod
-    def parse(cls, cfg: Mapping[str, Any]) -> "TelescopeConfig":
-        """The domain_* fields are the LETKF presets of this telescope (read by conf/controller/letkf.yaml) and
-        dm_fit its default DM fit (read by dm.fit in conf/config.yaml)."""
-        p = "telescope"
-        reject_unknown(cfg, p, [f.name for f in fields(cls)])
-        return cls(name=str(cfg.get("name", "custom")),
-                   diameter=number(cfg, "diameter", p, lo=0, lo_open=True),
-                   n_subaps=number(cfg, "n_subaps", p, int, lo=2),
-                   pixels_per_subap=number(cfg, "pixels_per_subap", p, int, lo=2),
-                   transmission_threshold=number(cfg, "transmission_threshold", p, lo=0, hi=1, lo_open=True),
-                   **{k: cfg.get(k) for k in ("domains_per_side", "domain_margin", "domain_min_actuators", "dm_fit")})
+    name: str = described("custom", doc="preset name (run directory, summary)")
+    diameter: float = bounded(MISSING, 0, 100, lo_open=True, doc="telescope diameter (m)")
+    n_subaps: int = bounded(MISSING, 2, 1000, doc="Shack-Hartmann subapertures per side")
+    pixels_per_subap: int = bounded(10, 2, 64, doc="phase pixels per subaperture side")
+    transmission_threshold: float = bounded(0.5, 0, 1, lo_open=True,
+                                            doc="minimum illuminated fraction of a valid subaperture")
+    domains_per_side: Optional[int] = bounded(None, 1, 1000, doc="LETKF preset: estimation domains per side")
+    domain_margin: Optional[int] = bounded(None, 0, 1000, doc="LETKF preset: observation margin (subapertures)")
+    domain_min_actuators: Optional[int] = bounded(None, 1, 1_000_000,
+                                                  doc="LETKF preset: smaller domains merge into a neighbour")
+    dm_fit: Optional[str] = one_of(None, DM_FITS, doc="preset of dm.fit on this telescope (null: interpolate)")
 
 
-@dataclass(frozen=True)
+@dataclass
 class ChangeConfig:
-    """A non-stationary event: from frame ``at_step`` r0 and/or the wind speeds change (ramp over ramp_steps)."""
-    at_step: int
-    r0: float | None
-    wind_scale: float | None
-    ramp_steps: int
+    """``atmosphere.change``: from frame ``at_step`` r0 and/or the wind speeds change (a ramp over ramp_steps)."""
 
-    @classmethod
-    def parse(cls, cfg: Mapping[str, Any]) -> "ChangeConfig":
-        p = "atmosphere.change"
-        reject_unknown(cfg, p, [f.name for f in fields(cls)])
-        r0 = None if cfg.get("r0") is None else number(cfg, "r0", p, lo=0, lo_open=True)
-        # > 0: the AR1 laws follow the wind as a -> a^wind_scale, which must stay below 1
-        ws = None if cfg.get("wind_scale") is None else number(cfg, "wind_scale", p, lo=0, hi=100, lo_open=True)
-        require(r0 is not None or ws is not None, p, "sets neither r0 nor wind_scale")
-        return cls(at_step=number(cfg, "at_step", p, int, lo=0), r0=r0, wind_scale=ws,
-                   ramp_steps=0 if cfg.get("ramp_steps") is None else number(cfg, "ramp_steps", p, int, lo=0))
+    at_step: int = bounded(MISSING, 0, 10**12, doc="first frame of the change")
+    r0: Optional[float] = bounded(None, 0.01, 100, doc="new Fried parameter (m); null: unchanged")
+    wind_scale: Optional[float] = bounded(None, 0, 100, lo_open=True, doc="multiplier on all speeds; null: 1")
+    ramp_steps: int = bounded(0, 0, 10**12, doc="0: a step; else a linear ramp over this many frames")
 
-    def as_schedule(self) -> dict:
-        return {"at_step": self.at_step, "r0": self.r0, "wind_scale": self.wind_scale, "ramp_steps": self.ramp_steps}
+    def check(self, run) -> list[tuple[str, str]]:
+        if self.r0 is None and self.wind_scale is None:
+            return [("atmosphere.change", "sets neither r0 nor wind_scale")]
+        return []
 
 
-@dataclass(frozen=True)
+@dataclass
 class AtmosphereConfig:
-    name: str
-    r0: float
-    L0: float
-    wavelength: float
-    speeds: tuple[float, ...]
-    directions: tuple[float, ...]
-    fractions: tuple[float, ...]
-    frequency: float
-    change: ChangeConfig | None
+    """``atmosphere=paper``: Von Karman frozen-flow layers at the science wavelength."""
 
-    @classmethod
-    def parse(cls, cfg: Mapping[str, Any]) -> "AtmosphereConfig":
-        p = "atmosphere"
-        reject_unknown(cfg, p, [f.name for f in fields(cls)])
-        lists = {}
-        for key in ("speeds", "directions", "fractions"):
-            value = cfg.get(key)
-            field = f"{p}.{key}"
-            require(isinstance(value, (list, tuple)) and len(value) > 0, field, f"must be a non-empty list, got {value!r}")
-            require(all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value),
-                    field, f"must hold finite numbers, got {list(value)}")
-            lists[key] = tuple(float(v) for v in value)
-        n = len(lists["speeds"])
-        for key in ("directions", "fractions"):
-            require(len(lists[key]) == n, f"{p}.{key}", f"must have one entry per layer ({n}), got {len(lists[key])}")
-        require(all(v >= 0 for v in lists["speeds"]), f"{p}.speeds", "must be >= 0 m/s")
-        require(all(v >= 0 for v in lists["fractions"]) and abs(sum(lists["fractions"]) - 1) < 1e-6,
-                f"{p}.fractions", f"must be >= 0 and sum to 1, got {list(lists['fractions'])}")
-        change = cfg.get("change")
-        require(change is None or isinstance(change, Mapping), f"{p}.change",
-                f"must be null or a mapping {{at_step, r0, wind_scale, ramp_steps}}, got {change!r}")
-        return cls(name=str(cfg.get("name", "custom")),
-                   r0=number(cfg, "r0", p, lo=0, lo_open=True),
-                   L0=number(cfg, "L0", p, lo=0, lo_open=True),
-                   wavelength=number(cfg, "wavelength", p, lo=0, lo_open=True),
-                   frequency=number(cfg, "frequency", p, lo=0, lo_open=True),
-                   change=None if change is None else ChangeConfig.parse(change), **lists)
+    name: str = described("custom", doc="preset name")
+    r0: float = bounded(MISSING, 0.01, 100, doc="Fried parameter (m) at the wavelength below")
+    L0: float = bounded(MISSING, 0.1, 10_000, doc="outer scale (m)")
+    wavelength: float = bounded(1.654e-6, 1e-8, 1e-3, doc="WFS and science wavelength (m)")
+    speeds: List[float] = bounded(None, 0, 200, factory=lambda: [MISSING], doc="wind speed per layer (m/s)")
+    directions: List[float] = bounded(None, -360, 360, factory=lambda: [MISSING],
+                                      doc="wind direction per layer (deg from +x)")
+    fractions: List[float] = bounded(None, 0, 1, factory=lambda: [MISSING], doc="relative Cn2 per layer")
+    frequency: float = bounded(500.0, 1, 100_000, doc="loop frame rate (Hz)")
+    change: Optional[ChangeConfig] = described(None, doc="non-stationary event (experiment=nonstationary)")
 
     @property
     def dt(self) -> float:
         return 1.0 / self.frequency
 
+    def check(self, run) -> list[tuple[str, str]]:
+        n = len(self.speeds)
+        out = [(f"atmosphere.{key}", f"must have one entry per layer ({n}), got {len(getattr(self, key))}")
+               for key in ("directions", "fractions") if len(getattr(self, key)) != n]
+        if n == 0:
+            out.append(("atmosphere.speeds", "must list at least one layer"))
+        if abs(sum(self.fractions) - 1) >= 1e-6:
+            out.append(("atmosphere.fractions", f"must sum to 1, got {list(self.fractions)}"))
+        return out
 
-@dataclass(frozen=True)
+    def prior(self) -> TurbulencePrior:
+        """The configured turbulence, as the turbulence model is told it."""
+        return TurbulencePrior(self.r0, self.L0, tuple(self.speeds), tuple(self.directions), tuple(self.fractions),
+                               self.dt)
+
+
+@dataclass
+class WFSConfig:
+    """``wfs``: the Shack-Hartmann measurement model and its noise."""
+
+    noise_variance: float = bounded(0.1, 0, 10_000, doc="rad^2 per slope (noise=low|mid|high: 0.01 / 0.1 / 1)")
+    model: str = one_of("fried", WFS_MODELS, doc="fried: corner-phase differences (the paper's D) | gradient: "
+                                                 "mean pixel gradient")
+
+
+@dataclass
+class DMConfig:
+    """``dm``: Gaussian influence functions and the fit of the estimated phase."""
+
+    coupling: float = bounded(0.3, 0, 1, lo_open=True, hi_open=True, doc="influence at the neighbouring actuator")
+    fit: Optional[str] = one_of("${telescope.dm_fit}", DM_FITS, doc="phase at actuators -> commands (null: "
+                                                                    "interpolate)")
+
+
+@dataclass
+class ModelConfig:
+    """``model=frozen_flow|ar1``: the turbulence model the KF, ETKF and LETKF share (built once per run)."""
+
+    driving_noise: str = one_of("frozen_flow", DRIVING_NOISE, doc="Q: the paper's ar1 or frozen_flow increments")
+    ar1: float = bounded(0.999, 0, 1, lo_open=True, hi_open=True, doc="AR1 coefficient a")
+    horizon: int = bounded(20, 1, 100_000, doc="frozen_flow: frames whose increments Q matches")
+    sampler: str = one_of("auto", SAMPLER_METHODS, doc="exact sampler of Sigma_phi and Q (same covariance)")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        atm = run.atmosphere
+        if self.driving_noise == "frozen_flow" and not any(v * f > 0 for v, f in zip(atm.speeds, atm.fractions)):
+            return [("model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a "
+                                            "fraction > 0); a static atmosphere has Q = 0: use model=ar1")]
+        return []
+
+
+@dataclass
 class SimConfig:
-    steps: int
-    burn_in: int
-    seed: int
-    device: str
-    dtype: str
-    log_interval: int
-    image_interval: int
-    progress: bool
-    noise_variance: float
-    dm_coupling: float
-    wfs_model: str
-    dm_fit: str
-    cache_dir: str
+    """``sim``: run length, seeds, numerics and output."""
 
-    @classmethod
-    def parse(cls, sim: Mapping[str, Any], wfs: Mapping[str, Any], dm: Mapping[str, Any]) -> "SimConfig":
-        p = "sim"
-        known = ["steps", "burn_in", "seed", "device", "dtype", "log_interval", "image_interval", "progress",
-                 "cache_dir"]
-        reject_unknown(sim, p, known)
-        reject_unknown(wfs, "wfs", ["noise_variance", "model"])
-        reject_unknown(dm, "dm", ["coupling", "fit"])
-        steps = number(sim, "steps", p, int, lo=0)
-        burn_in = number(sim, "burn_in", p, int, lo=0)
-        require(steps == 0 or burn_in < steps, "sim.burn_in",
-                f"must be smaller than sim.steps ({steps}), got {burn_in}")
-        require(isinstance(sim.get("progress"), bool), "sim.progress", "must be true or false")
-        return cls(steps=steps, burn_in=burn_in, seed=number(sim, "seed", p, int, lo=0),
-                   device=choice(sim, "device", p, ("cpu", "cuda", "auto")),
-                   dtype=choice(sim, "dtype", p, ("float32", "float64")),
-                   log_interval=number(sim, "log_interval", p, int, lo=1),
-                   image_interval=number(sim, "image_interval", p, int, lo=0),
-                   progress=sim["progress"],
-                   noise_variance=number(wfs, "noise_variance", "wfs", lo=0),
-                   dm_coupling=number(dm, "coupling", "dm", lo=0, hi=1, lo_open=True, hi_open=True),
-                   wfs_model=choice(wfs, "model", "wfs", ("fried", "gradient")),
-                   dm_fit=choice({"fit": dm.get("fit") or "interpolate"}, "fit", "dm", ("interpolate", "minimum_variance")),
-                   cache_dir=str(sim.get("cache_dir") or "runs/cache"))
+    steps: int = bounded(1000, 0, 10**9, doc="frames at the frame rate (0: build the system, write the geometry)")
+    burn_in: int = bounded(200, 0, 10**9, doc="frames excluded from the averages")
+    seed: int = bounded(0, 0, 2**32 - 1, doc="seed of the turbulence, the noise and the ensembles")
+    device: str = one_of("cpu", ("cpu", "cuda", "auto"), doc="where the tensors live")
+    dtype: str = one_of("float64", ("float32", "float64"), doc="floating-point precision")
+    log_interval: int = bounded(100, 1, 10**6, doc="frames between host syncs / TensorBoard writes")
+    image_interval: int = bounded(500, 0, 10**9, doc="frames between residual-phase images (0: none)")
+    progress: bool = described(True, doc="progress bar")
+    divergence_windows: int = bounded(3, 0, 10**6, doc="stop when the residual exceeds the open-loop turbulence in "
+                                                        "this many consecutive log windows (0: only on blow-up)")
+    cache_dir: Optional[str] = described("runs/cache", doc="offline results (DM fit, Riccati gains); null: none")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        out = []
+        if self.steps and self.burn_in >= self.steps:
+            out.append(("sim.burn_in", f"must be smaller than sim.steps ({self.steps}), got {self.burn_in}"))
+        if self.device == "cuda" and not torch.cuda.is_available():
+            out.append(("sim.device", "cuda was requested but no CUDA device is available; allowed here: cpu, auto"))
+        return out
 
     @property
     def torch_dtype(self) -> torch.dtype:
         return {"float32": torch.float32, "float64": torch.float64}[self.dtype]
 
+    @property
     def torch_device(self) -> torch.device:
-        """Resolve ``auto`` and check that a requested GPU exists."""
         if self.device == "auto":
             return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        require(self.device != "cuda" or torch.cuda.is_available(), "sim.device",
-                "cuda was requested but no CUDA device is available; allowed here: cpu, auto")
         return torch.device(self.device)
 
 
-@dataclass(frozen=True)
+@dataclass
 class RunConfig:
-    telescope: TelescopeConfig
-    atmosphere: AtmosphereConfig
-    sim: SimConfig
-    controller: Mapping[str, Any]
+    """The whole run: one schema per group; ``controller`` is the schema of the law chosen."""
+
+    telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    wfs: WFSConfig = field(default_factory=WFSConfig)
+    dm: DMConfig = field(default_factory=DMConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    controller: Any = MISSING
+
+    def check(self, run) -> list[tuple[str, str]]:
+        change = self.atmosphere.change
+        if change is not None and self.sim.steps and change.at_step >= self.sim.steps:
+            return [("atmosphere.change.at_step", f"must be smaller than sim.steps ({self.sim.steps}), "
+                                                  f"got {change.at_step}")]
+        return []
 
 
-CONF_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
+def field_help(law: str) -> str:
+    """The presets of each config group, then the fields of every group (and of the law ``law``): type, range or
+    choices, meaning; for ``--help``."""
+    lines = ["== Config groups (group=option) =="]
+    for group in sorted(os.listdir(CONF_DIR)):
+        if os.path.isdir(os.path.join(CONF_DIR, group)):
+            options = sorted(f[:-5] for f in os.listdir(os.path.join(CONF_DIR, group)) if f.endswith(".yaml"))
+            lines.append(f"  {group}: {', '.join(options)}")
+    lines += ["", "== Fields (group.field=value; type, range, meaning) =="]
+    groups = [(f.name, f.default_factory) for f in dataclasses.fields(RunConfig) if f.name != "controller"]
+    groups.append(("controller", CONTROLLERS[law].schema if law in CONTROLLERS else None))
+    for group, schema in groups:
+        if schema is None:
+            continue
+        lines.append(f"  {group}:" + (f" ({law})" if group == "controller" else ""))
+        for name, text in field_docs(schema).items():
+            kind = getattr(schema.__dataclass_fields__[name].type, "__name__", schema.__dataclass_fields__[name].type)
+            lines.append(f"    {group}.{name} ({kind}): {text}")
+    return "\n".join(lines)
 
 
-def compose(overrides: list[str] = ()) -> dict:
-    """The composed config of ``python -m aotorch <overrides>`` as a plain dict, for scripts and benchmarks."""
-    from hydra import compose as hydra_compose, initialize_config_dir
-    from omegaconf import OmegaConf
+def _register() -> None:
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=RunConfig)
+    for name, law in CONTROLLERS.items():
+        cs.store(group="controller", name=f"{name}_schema", node=law.schema)
+    if not OmegaConf.has_resolver("aotorch_fields"):
+        OmegaConf.register_new_resolver("aotorch_fields", field_help)
+
+
+_register()
+
+
+def _schemas() -> dict[str, type]:
+    """{group: schema class} of the fixed groups."""
+    return {f.name: f.default_factory for f in dataclasses.fields(RunConfig) if f.name != "controller"}
+
+
+def _did_you_mean(key: str) -> str:
+    """' (it is model.ar1)' when the unknown ``group.field`` is a field of another group."""
+    field_name = key.rpartition(".")[2]
+    for group, schema in _schemas().items():
+        if field_name in {f.name for f in dataclasses.fields(schema)} and not key.startswith(group + "."):
+            return f" (it is {group}.{field_name})"
+    return ""
+
+
+def explain(err: BaseException) -> str:
+    """One line for a composition / OmegaConf error: '<field>: <message>' (the field OmegaConf names)."""
+    while err.__cause__ is not None and not isinstance(err, OmegaConfBaseException):
+        err = err.__cause__
+    key = getattr(err, "full_key", None)
+    lines = [line.strip() for line in str(getattr(err, "msg", "") or err).strip().splitlines()]
+    message = lines[0] if lines and lines[0] else type(err).__name__
+    schema = getattr(err, "object_type", None)
+    if isinstance(err, (ConfigAttributeError, ConfigKeyError)) and key and dataclasses.is_dataclass(schema):
+        allowed = ", ".join(sorted(f.name for f in dataclasses.fields(schema)))
+        return f"{key}: unknown field{_did_you_mean(key)}; allowed: {allowed}"
+    starts = [i for i, line in enumerate(lines) if line.startswith("Available options")]
+    if "Could not find" in message and starts:
+        options = []
+        for line in lines[starts[0] + 1:]:
+            if not line or line.startswith("Config search path"):
+                break
+            options.append(line)
+        message += f"; available: {', '.join(options)}"
+    return f"{key}: {message}" if key else message
+
+
+def compose(overrides: list[str] = ()) -> DictConfig:
+    """The composed (typed) config of ``python -m aotorch <overrides>``, for scripts and benchmarks.
+
+    Raises ConfigError (one line naming the field) for an override Hydra or the schemas reject.
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = hydra_compose("config", overrides=list(overrides))
-    return OmegaConf.to_container(cfg, resolve=True)
+        try:
+            return hydra_compose("config", overrides=list(overrides))
+        except (HydraException, OmegaConfBaseException) as err:
+            raise ConfigError(explain(err)) from None
 
 
-def parse_config(cfg: Mapping[str, Any]) -> RunConfig:
-    """Validate a composed config (a plain nested dict, e.g. OmegaConf.to_container(cfg, resolve=True))."""
-    for group in ("telescope", "atmosphere", "sim", "wfs", "dm", "controller"):
-        require(isinstance(cfg.get(group), Mapping), group, "config group is missing")
-    controller = dict(cfg["controller"])
-    require(isinstance(controller.get("name"), str), "controller.name", "is required")
-    run = RunConfig(telescope=TelescopeConfig.parse(cfg["telescope"]),
-                    atmosphere=AtmosphereConfig.parse(cfg["atmosphere"]),
-                    sim=SimConfig.parse(cfg["sim"], cfg["wfs"], cfg["dm"]),
-                    controller=controller)
-    change = run.atmosphere.change
-    require(change is None or run.sim.steps == 0 or change.at_step < run.sim.steps, "atmosphere.change.at_step",
-            f"must be smaller than sim.steps ({run.sim.steps}), got {change.at_step if change else None}")
+def _typed(cfg: DictConfig | Mapping) -> DictConfig:
+    """``cfg`` merged into the schemas (a plain mapping is type-checked here as Hydra does at composition)."""
+    plain = OmegaConf.to_container(cfg, resolve=False) if isinstance(cfg, DictConfig) else dict(cfg)
+    if not isinstance(plain.get("controller"), Mapping):
+        raise ConfigError("controller: config group is missing (e.g. controller=integrator)")
+    name = plain["controller"].get("name")
+    if name not in CONTROLLERS:
+        raise ConfigError(f"controller.name: must be one of {', '.join(CONTROLLERS)}, got {name!r}")
+    base = OmegaConf.structured(RunConfig)
+    base.controller = OmegaConf.structured(CONTROLLERS[name].schema)
+    return OmegaConf.merge(base, plain)
+
+
+def parse_config(cfg: DictConfig | Mapping) -> RunConfig:
+    """Validate a composed config (Hydra's DictConfig, or a plain nested mapping) -> RunConfig.
+
+    Raises ConfigError naming the field: unknown keys, wrong types, values outside their declared range, and the
+    schemas' cross-group constraints.
+    """
+    try:
+        run = OmegaConf.to_object(_typed(cfg))
+    except OmegaConfBaseException as err:
+        raise ConfigError(explain(err)) from None
+    validate(run)
     return run
+
+
+def law_config(name: str, **fields) -> Any:
+    """The schema instance of law ``name`` with ``fields`` set, its ranges checked (interpolations must be
+    resolved; cross-group constraints need the whole run: :func:`parse_config`)."""
+    if name not in CONTROLLERS:
+        raise ConfigError(f"controller.name: must be one of {', '.join(CONTROLLERS)}, got {name!r}")
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(CONTROLLERS[name].schema), fields))
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"controller.{explain(err)}") from None
+    check_ranges(cfg, "controller")
+    return cfg
+
+
+def plain(run: RunConfig) -> dict:
+    """The run config as a plain nested dict (for summaries, hparams and fingerprints)."""
+    return dataclasses.asdict(run)

@@ -24,7 +24,7 @@ class DeformableMirror:
     def __init__(self, geometry: Geometry, coupling: float = 0.3,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64):
         if not 0.0 < coupling < 1.0:
-            raise ValueError(f"dm.coupling must be in (0, 1), got {coupling}")
+            raise ValueError(f"coupling must be in (0, 1), got {coupling}")
         self.geometry, self.coupling = geometry, float(coupling)
         ns, n_pix, d = geometry.n_subaps, geometry.n_pix, geometry.pitch
         x_act = (torch.arange(ns + 1, device=device, dtype=dtype) - ns / 2) * d
@@ -66,6 +66,7 @@ class DeformableMirror:
         Von Karman interpolation, independent of r0); N_P [n_pix_pupil, n_act] is the DM on the pupil pixels.
         Sigma is evaluated by linear interpolation of B_VK(r) tabulated every D / 2^16 (relative error < 1e-6);
         cost 2 n_pupil n_act^2 flop (16 m: 1.2e11), meant for up to a few thousand actuators.
+        Computed and returned in float64 on the CPU (the caller casts).
         """
         from .atmosphere import von_karman_covariance
 
@@ -93,8 +94,7 @@ class DeformableMirror:
             gram += n_p.T @ n_p
             cross += n_p.T @ s_pa
         s_aa = von_karman_covariance(torch.cdist(xy_a, xy_a), 1.0, L0)
-        F = torch.linalg.solve(gram, torch.linalg.solve(s_aa, cross.T).T)       # cross Sigma_aa^{-1} (symmetric)
-        return F.to(self.device, self.dtype)
+        return torch.linalg.solve(gram, torch.linalg.solve(s_aa, cross.T).T)     # cross Sigma_aa^{-1} (symmetric)
 
     def interaction_matrix(self, wfs, chunk: int = 128) -> torch.Tensor:
         """M_int [p, n_act]: geometric WFS slopes of each actuator poke, M_int[:, a] = S(N e_a).

@@ -11,6 +11,7 @@ Conventions (used by every module):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,15 +22,16 @@ import scipy.ndimage
 class Geometry:
     """Static geometry of a zonal SCAO system (numpy, built once; modules move what they need to the device).
 
-    Attributes:
-        diameter: telescope diameter D (m).
-        n_subaps: subapertures per side of the Shack-Hartmann.
-        pixels_per_subap: phase pixels per subaperture side.
-        threshold: minimum illuminated fraction of a valid subaperture.
-        pupil: [n_pix, n_pix] bool, pixel centres inside the circular pupil.
-        subap_fraction: [n_subaps, n_subaps] illuminated fraction of each subaperture.
-        valid_subaps: [n_subaps, n_subaps] bool.
-        valid_actuators: [n_subaps+1, n_subaps+1] bool, corners of valid subapertures (Fried geometry).
+    Attributes
+    ----------
+    diameter : telescope diameter D (m).
+    n_subaps : subapertures per side of the Shack-Hartmann.
+    pixels_per_subap : phase pixels per subaperture side.
+    threshold : minimum illuminated fraction of a valid subaperture.
+    pupil : [n_pix, n_pix] bool, pixel centres inside the circular pupil.
+    subap_fraction : [n_subaps, n_subaps] illuminated fraction of each subaperture.
+    valid_subaps : [n_subaps, n_subaps] bool.
+    valid_actuators : [n_subaps+1, n_subaps+1] bool, corners of valid subapertures (Fried geometry).
     """
 
     diameter: float
@@ -117,7 +119,19 @@ def illuminated_fraction(n_subaps: int, supersample: int = 32) -> np.ndarray:
 
 def build_geometry(diameter: float, n_subaps: int, pixels_per_subap: int = 10,
                    transmission_threshold: float = 0.5) -> Geometry:
-    """Circular unobstructed pupil, valid subapertures (illuminated fraction >= threshold), Fried actuators."""
+    """Circular unobstructed pupil, valid subapertures (illuminated fraction >= threshold), Fried actuators.
+
+    Raises ValueError naming the argument: diameter <= 0, n_subaps < 2, pixels_per_subap < 2, a threshold outside
+    (0, 1], no valid subaperture, or a valid subaperture without two neighbouring pupil pixels along x and y
+    (too few pixels per subaperture to sample its phase).
+    """
+    if not (isinstance(diameter, (int, float)) and math.isfinite(diameter) and diameter > 0):
+        raise ValueError(f"diameter must be a positive finite number, got {diameter!r}")
+    for name, value in (("n_subaps", n_subaps), ("pixels_per_subap", pixels_per_subap)):
+        if not isinstance(value, (int, np.integer)) or value < 2:
+            raise ValueError(f"{name} must be an integer >= 2, got {value!r}")
+    if not 0.0 < transmission_threshold <= 1.0:
+        raise ValueError(f"transmission_threshold must be in (0, 1], got {transmission_threshold!r}")
     n_pix = n_subaps * pixels_per_subap
     c = (np.arange(n_pix) + 0.5 - n_pix / 2) / (n_pix / 2)
     pupil = (c[None, :] ** 2 + c[:, None] ** 2) <= 1.0
@@ -127,6 +141,16 @@ def build_geometry(diameter: float, n_subaps: int, pixels_per_subap: int = 10,
     for dr in (0, 1):
         for dc in (0, 1):
             act[dr:dr + n_subaps, dc:dc + n_subaps] |= valid
+    if not valid.any():
+        raise ValueError(f"transmission_threshold: no subaperture is illuminated to {transmission_threshold} "
+                         f"with {n_subaps} subapertures across")
+    q = pixels_per_subap
+    pup = pupil.reshape(n_subaps, q, n_subaps, q)
+    pairs_x = (pup[..., 1:] & pup[..., :-1]).sum(axis=(1, 3))
+    pairs_y = (pup[:, 1:] & pup[:, :-1]).sum(axis=(1, 3))
+    if ((pairs_x == 0) | (pairs_y == 0))[valid].any():
+        raise ValueError(f"pixels_per_subap: {q} pixels per subaperture leave a valid subaperture without two "
+                         f"neighbouring pupil pixels; use more pixels or a higher transmission_threshold")
     return Geometry(float(diameter), int(n_subaps), int(pixels_per_subap), float(transmission_threshold),
                     pupil, fraction, valid, act)
 
@@ -135,11 +159,12 @@ def build_geometry(diameter: float, n_subaps: int, pixels_per_subap: int = 10,
 class Decomposition:
     """Estimation domains (a partition of the valid actuators) and their observation regions.
 
-    Attributes:
-        domain_of_actuator: [n_act] domain index of each valid actuator (each actuator in exactly one domain).
-        actuators: per domain, the sorted valid-actuator indices.
-        subaps: per domain, the sorted valid-subaperture indices of its observation region.
-        boxes: [B, 2, 2] (row, col) of the lowest and highest actuator of each domain (its bounding box).
+    Attributes
+    ----------
+    domain_of_actuator : [n_act] domain index of each valid actuator (each actuator in exactly one domain).
+    actuators : per domain, the sorted valid-actuator indices.
+    subaps : per domain, the sorted valid-subaperture indices of its observation region.
+    boxes : [B, 2, 2] (row, col) of the lowest and highest actuator of each domain (its bounding box).
     """
 
     domain_of_actuator: np.ndarray
@@ -192,9 +217,9 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
       subaperture that has a corner in the domain.
     """
     if domains_per_side < 1:
-        raise ValueError(f"controller.domains_per_side must be >= 1, got {domains_per_side}")
+        raise ValueError(f"domains_per_side must be >= 1, got {domains_per_side}")
     if margin < 0:
-        raise ValueError(f"controller.margin must be >= 0, got {margin}")
+        raise ValueError(f"margin must be >= 0, got {margin}")
     na = geometry.n_subaps + 1
     sizes = _block_sizes(na, domains_per_side)
     if shifted:
@@ -246,7 +271,7 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
 def _block_sizes(n: int, blocks: int) -> np.ndarray:
     base, extra = divmod(n, blocks)
     if base == 0:
-        raise ValueError(f"controller.domains_per_side must be <= {n} actuators per side, got {blocks}")
+        raise ValueError(f"domains_per_side must be <= {n} (actuators per side), got {blocks}")
     sizes = np.full(blocks, base)
     sizes[np.argsort(np.abs(np.arange(blocks) - (blocks - 1) / 2), kind="stable")[:extra]] += 1
     return sizes

@@ -1,8 +1,10 @@
 """Tables from finished runs: ``python -m aotorch.report DIR [--by key,key] [--reference kf]``.
 
 Collects every summary.json under DIR (a Hydra multirun folder, or several), prints one markdown row per run
-sorted by the ``--by`` keys, and, when runs of the reference law exist with the same telescope, noise, seed
-and turbulence model, the loss of coherent energy against it, (E_ref - E) / E_ref, as in the paper's figures 2 and 3.
+sorted by the ``--by`` keys, and the loss of coherent energy against the reference law, (E_ref - E) / E_ref, as
+in the paper's figures 2 and 3, for runs that share everything but the law: the same ``setup_id`` (telescope,
+atmosphere with its change, WFS, DM, noise, steps, burn-in, seed, dtype) and, for laws on a turbulence model,
+the same ``model_id``. A run without a unique reference gets no loss and a note saying why.
 """
 from __future__ import annotations
 
@@ -26,32 +28,29 @@ def load(paths: list[str]) -> list[dict]:
     return rows
 
 
-def _model(r: dict):
-    """The turbulence model of a Kalman-type run (None for laws without one, e.g. the integrator)."""
-    return (r["driving_noise"], r.get("ar1"), r.get("horizon")) if "driving_noise" in r else None
-
-
 def with_loss(rows: list[dict], reference: str) -> list[dict]:
-    """Add ``loss_vs_<reference>`` = (E_ref - E) / E_ref for runs sharing telescope, noise, seed and turbulence
-    model (driving_noise, ar1, horizon), where exactly one reference run has that key (a sweep of the reference
-    itself gets no loss column). A law without a model (integrator) is compared when exactly one reference
-    model ran on its telescope, noise and seed."""
-    refs, seen = {}, set()
+    """Add ``loss_vs_<reference>`` = (E_ref - E) / E_ref where exactly one reference run shares the row's setup
+    (``setup_id``, and ``model_id`` when the row has one: a law without a turbulence model, e.g. the integrator,
+    is compared when exactly one reference model ran on its setup); otherwise a ``note``."""
+    refs: dict[str, list[dict]] = {}
     for r in rows:
-        if r["controller"] == reference and "coherent_energy" in r:
-            key = (r["telescope"], r.get("noise_variance"), r["seed"], _model(r))
-            if key in refs:
-                seen.add(key)
-            refs[key] = r["coherent_energy"]
-    refs = {k: v for k, v in refs.items() if k not in seen}
+        if r.get("controller") == reference and "coherent_energy" in r and "setup_id" in r:
+            refs.setdefault(r["setup_id"], []).append(r)
     for r in rows:
-        base = (r["telescope"], r.get("noise_variance"), r["seed"])
-        if _model(r) is None:
-            matches = [v for k, v in refs.items() if k[:3] == base]
-            e_ref = matches[0] if len(matches) == 1 else None
+        if "coherent_energy" not in r:
+            continue
+        if "setup_id" not in r:
+            r["note"] = "no setup_id (older run): no loss"
+            continue
+        same = refs.get(r["setup_id"], [])
+        if "model_id" in r:
+            same = [ref for ref in same if ref.get("model_id") == r["model_id"]]
+        if not same:
+            r["note"] = f"no {reference} run with the same setup"
+        elif len(same) > 1:
+            r["note"] = f"{len(same)} {reference} runs share this setup: no unique reference"
         else:
-            e_ref = refs.get(base + (_model(r),))
-        if e_ref and "coherent_energy" in r:
+            e_ref = same[0]["coherent_energy"]
             r[f"loss_vs_{reference}"] = (e_ref - r["coherent_energy"]) / e_ref
     return rows
 
@@ -82,7 +81,7 @@ def main(argv=None) -> int:
     rows = with_loss(rows, args.reference)
     keys = [k for k in args.by.split(",") if k]
     rows.sort(key=lambda r: tuple((str(type(r.get(k))), r.get(k) if r.get(k) is not None else "") for k in keys))
-    print(table(rows, COLUMNS + (f"loss_vs_{args.reference}",)))
+    print(table(rows, COLUMNS + (f"loss_vs_{args.reference}", "note")))
     return 0
 
 

@@ -10,7 +10,6 @@ import torch
 
 from .geometry import Geometry
 
-
 WFS_MODELS = ("fried", "gradient")
 
 
@@ -49,25 +48,25 @@ class ShackHartmann:
 
     Both give the exact difference a*d across a subaperture for a tilt a*x and zero for a piston.
 
-    Args:
-        geometry: the system geometry; model: ``fried`` | ``gradient``; device, dtype: where the weights live.
+    Parameters
+    ----------
+    geometry : the system geometry.
+    device, dtype : where the weights live.
+    model : ``fried`` | ``gradient``.
     """
 
     def __init__(self, geometry: Geometry, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64,
                  model: str = "fried"):
         if model not in WFS_MODELS:
-            raise ValueError(f"wfs.model must be one of {', '.join(WFS_MODELS)}, got {model!r}")
+            raise ValueError(f"model must be one of {', '.join(WFS_MODELS)}, got {model!r}")
         self.geometry, self.model = geometry, model
         self._fried = FriedModel(geometry, device, dtype)
         ns, q = geometry.n_subaps, geometry.pixels_per_subap
         pup = torch.as_tensor(geometry.pupil, dtype=dtype, device=device).reshape(ns, q, ns, q)
         pair_x = pup[..., 1:] * pup[..., :-1]            # [ns, q, ns, q-1]
         pair_y = pup[:, 1:] * pup[:, :-1]                # [ns, q-1, ns, q]
-        valid = torch.as_tensor(geometry.valid_subaps, device=device)
-        count_x = pair_x.sum(dim=(1, 3))
+        count_x = pair_x.sum(dim=(1, 3))      # > 0 on every valid subaperture (build_geometry checks it)
         count_y = pair_y.sum(dim=(1, 3))
-        if bool(((count_x == 0) | (count_y == 0))[valid].any()):
-            raise ValueError("telescope.transmission_threshold: a valid subaperture has no illuminated pixel pair")
         self._wx = pair_x * (q / count_x.clamp(min=1))[:, None, :, None]
         self._wy = pair_y * (q / count_y.clamp(min=1))[:, None, :, None]
         self._act_flat = torch.as_tensor(geometry.actuator_flat, device=device)

@@ -1,5 +1,8 @@
 # aotorch default: a short, meaningful 8 m closed-loop run (integrator), < 1 min on a 2-core CPU.
+# Every field is declared, with its type, range and meaning, in the schemas of aotorch/config.py (telescope,
+# atmosphere, wfs, dm, sim, model) and of each law's module (controller); the files here only choose presets.
 defaults:
+  - base_config
   - _self_
   - telescope: 8m
   - atmosphere: paper
@@ -7,25 +10,6 @@ defaults:
   - controller: integrator
   - model: frozen_flow     # the turbulence model of kf / etkf / letkf: frozen_flow | ar1 (the paper's)
   - experiment: null
-
-wfs:
-  noise_variance: 0.1      # rad^2 per slope; set by the noise preset (low|mid|high)
-  model: fried             # fried: corner-phase differences (the paper's D) | gradient: mean pixel gradient
-
-dm:
-  coupling: 0.3            # influence function value at the neighbouring actuator
-  fit: ${telescope.dm_fit}   # phase at actuators -> commands: interpolate | minimum_variance (null: interpolate)
-
-sim:
-  steps: 1000              # frames at 500 Hz (0: build the system, write the geometry keys, exit)
-  burn_in: 200             # frames excluded from the averages
-  seed: 0
-  device: cpu              # cpu | cuda | auto
-  dtype: float64           # float32 | float64
-  log_interval: 100        # frames between host syncs / TensorBoard writes
-  image_interval: 500      # frames between residual-phase images (0: none)
-  progress: true
-  cache_dir: runs/cache    # offline results (Riccati gains) shared by sweeps (relative to the launch dir)
 
 hydra:
   run:
@@ -35,3 +19,30 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+  job_logging:              # aotorch's own log lines (build steps, timings) go to <run dir>/__main__.log only
+    loggers:
+      aotorch:
+        level: INFO
+        handlers: [file]
+        propagate: false
+  help:
+    app_name: aotorch
+    template: |-
+      aotorch: batched KF / ETKF / local-ETKF control of a zonal SCAO loop (8, 16, 40 m), Gray et al. 2014.
+
+      Usage: python -m aotorch [group=option ...] [group.field=value ...]     (-m: a multirun sweep)
+
+      ${aotorch_fields:${controller.name}}
+
+      == Examples ==
+        python -m aotorch                                          8 m integrator, 1000 frames
+        python -m aotorch controller=kf noise=high                 KF at 1 rad^2 per slope
+        python -m aotorch controller=letkf telescope=16m controller.members=64
+        python -m aotorch -m controller=integrator controller.gain=0.2,0.4,0.6
+        python -m aotorch experiment=nonstationary controller=kf controller.mode=retune
+        python -m aotorch controller=etkf --help                   the fields of another law
+        python -m aotorch.report runs/multirun/<date>/<time>       table + losses vs the KF
+        python -m aotorch.bench --help
+
+      == The config these arguments compose ==
+      $CONFIG

@@ -51,7 +51,12 @@ BAD = [
     ("burn_in", ("sim.steps=10", "sim.burn_in=20"), "sim.burn_in"),
     ("dtype", ("sim.dtype=float16",), "sim.dtype"),
     ("steps", ("sim.steps=-5",), "sim.steps"),
-    ("kf_ar1", ("controller=kf", "controller.ar1=1.0"), "controller.ar1"),
+    ("kf_ar1", ("controller=kf", "controller.ar1=1.0"), "controller.ar1"),    # unknown: it is model.ar1
+    ("model_ar1", ("controller=kf", "model.ar1=1.0"), "model.ar1"),
+    ("gain_text", ("controller.gain=abc",), "controller.gain"),
+    ("unknown_field", ("controller.foo=1",), "controller.foo"),
+    ("cache_dir_file", ("controller=kf", "sim.cache_dir=/etc/hostname"), "sim.cache_dir"),
+    ("controller_null", ("controller=null",), "controller"),
     ("kf_no_noise", ("controller=kf", "wfs.noise_variance=0"), "wfs.noise_variance"),
     ("fractions", ("atmosphere.fractions=[0.5,0.5,0.5]",), "atmosphere.fractions"),
     ("cuda", ("sim.device=cuda",), "sim.device"),
@@ -98,8 +103,8 @@ def app_runs(tmp_path_factory):
         tmp = root / name
         tmp.mkdir()
         out_dir = f"hydra.sweep.dir={tmp / 'multi'}" if "-m" in args else f"hydra.run.dir={tmp / 'run'}"
-        cmd = [sys.executable, "-m", "aotorch", *args, out_dir, "sim.progress=false",
-               f"sim.cache_dir={tmp / 'cache'}"]
+        cache = [] if any(a.startswith("sim.cache_dir=") for a in args) else [f"sim.cache_dir={tmp / 'cache'}"]
+        cmd = [sys.executable, "-m", "aotorch", *args, out_dir, "sim.progress=false", *cache]
         proc = subprocess.run(cmd, cwd=REPO, env=app_env(), capture_output=True, text=True, timeout=300)
         return name, (tmp, proc)
 

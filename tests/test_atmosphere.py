@@ -21,8 +21,8 @@ import torch
 
 from aotorch.atmosphere import (
     FrozenFlowAtmosphere,
-    fft_size,
     _screen_spectrum,
+    fft_size,
     piston_removed_variance,
     von_karman_covariance,
     von_karman_psd,

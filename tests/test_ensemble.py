@@ -25,54 +25,30 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from conftest import REPO, load_run
 from omegaconf import OmegaConf
 
 from aotorch.atmosphere import von_karman_covariance
-from aotorch.config import ConfigError, parse_config
-from aotorch.controllers import build_controller
-from aotorch.controllers.ar1 import VonKarmanSampler
+from aotorch.config import ConfigError
+from aotorch.controllers import CONTROLLERS, build_controller
 from aotorch.controllers.base import DivergenceError
-from aotorch.controllers.etkf import ETKF
-from aotorch.controllers.letkf import LETKF
 from aotorch.geometry import build_geometry, decompose
 from aotorch.linalg import etkf_analysis
 from aotorch.loop import run_loop
-from aotorch.system import build_system
+from aotorch.run import build_run, build_system, build_turbulence_model
+from aotorch.samplers import CirculantSampler
+from aotorch.turbulence_model import von_karman_fn
 
-CONF_DIR = str((Path(__file__).resolve().parent.parent / "conf").resolve())
+CONF_DIR = str(REPO / "conf")
 T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "telescope.pixels_per_subap=10",
       "telescope.transmission_threshold=0.5", "telescope.domains_per_side=2", "telescope.domain_margin=1",
       "telescope.domain_min_actuators=1"]
 R0, L0 = 0.525, 25.0
 F64 = torch.float64
+MODEL_FIELDS = {"ar1", "driving_noise", "horizon", "sampler"}
 
 
 # ---------------------------------------------------------------------------------------------------- fixtures
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _single_threaded():
-    """Small sequential matrix work on a shared 2-core machine: one intra-op thread (restored afterwards)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("cache")
-
-
-def load_config(cache_dir, overrides=()):
-    """conf/config.yaml composed with ``overrides`` (interpolations resolved: letkf.yaml reads telescope.*)."""
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="config",
-                      overrides=[f"sim.cache_dir={cache_dir}", "sim.progress=false", *overrides])
-    return parse_config(OmegaConf.to_container(cfg, resolve=True))
 
 
 class _Configs:
@@ -84,13 +60,17 @@ class _Configs:
 
     def cfg(self, *overrides):
         if overrides not in self._cfg:
-            self._cfg[overrides] = load_config(self.cache_dir, overrides)
+            self._cfg[overrides] = load_run(self.cache_dir, overrides)
         return self._cfg[overrides]
 
     def system(self, *overrides):
         if overrides not in self._sys:
             self._sys[overrides] = build_system(self.cfg(*overrides))
         return self._sys[overrides]
+
+    def system_of(self, ctrl):
+        """The built system whose plant the controller runs on."""
+        return next(s for s in self._sys.values() if s.plant is ctrl.plant)
 
 
 @pytest.fixture(scope="module")
@@ -102,16 +82,23 @@ SYS_T4 = tuple(T4) + ("sim.steps=10", "sim.burn_in=0")
 SYS_8M = ("sim.steps=600", "sim.burn_in=100")
 
 
-def controller_cfg(configs, name, telescope=SYS_T4, **over):
-    """The composed conf/controller/<name>.yaml (for ``telescope``), with fields overridden."""
-    cfg = dict(configs.cfg(*telescope, f"controller={name}").controller)
-    cfg.update(over)
-    return cfg
+def _value(v) -> str:
+    return "null" if v is None else str(v).lower() if isinstance(v, bool) else str(v)
 
 
 def make(configs, name, telescope=SYS_T4, seed=0, **over):
+    """The law ``name`` on the memoised system of ``telescope``, with model fields (ar1, driving_noise, horizon,
+    sampler) and controller fields overridden as on the command line (validated as the app validates them)."""
+    fields = tuple(f"{'model' if k in MODEL_FIELDS else 'controller'}.{k}={_value(v)}" for k, v in over.items())
+    run = configs.cfg(*telescope, f"controller={name}", *fields)
     system = configs.system(*telescope)
-    return build_controller(system, controller_cfg(configs, name, telescope, **over), seed=seed)
+    law_model = build_turbulence_model(run, system.plant) if CONTROLLERS[name].cls.needs_model else None
+    return build_controller(system.plant, run.controller, model=law_model, seed=seed)
+
+
+def update(ctrl, rows, HX, y, a=0.98):
+    """The law's ensemble transform of ``rows`` (the analysed rows; the command-only offset is dropped)."""
+    return ctrl.transform(rows, HX, y, a)[0]
 
 
 @contextlib.contextmanager
@@ -137,10 +124,11 @@ def _tolerate_singular_solve():
 def _random_inputs(system, m, seed, blocks):
     """rows [blocks n_act, m] with a common offset, HX = D rows[-n:] + small noise, y [p] (float64, CPU)."""
     g = torch.Generator().manual_seed(seed)
-    n, p = system.geometry.n_actuators, system.geometry.n_slopes
+    plant = system
+    n, p = plant.geometry.n_actuators, plant.geometry.n_slopes
     rows = torch.randn(blocks * n, m, generator=g, dtype=F64) + 3.0 * torch.randn(blocks * n, 1, generator=g,
                                                                                    dtype=F64)
-    HX = system.fried.apply(rows[-n:].cpu()) + 0.1 * torch.randn(p, m, generator=g, dtype=F64)
+    HX = plant.fried.apply(rows[-n:].cpu()) + 0.1 * torch.randn(p, m, generator=g, dtype=F64)
     y = HX.mean(dim=1) + torch.randn(p, generator=g, dtype=F64)
     return rows, HX, y
 
@@ -287,10 +275,9 @@ def test_single_domain_letkf_constructs(configs, piston):
     (With one domain G = D E = D 1 = 0, so there is no differential piston to remove: c must be 0.)"""
     letkf = make(configs, "letkf", **SINGLE, piston=piston)
     assert letkf.dec.n_domains == 1
-    rows, HX, y = _random_inputs(letkf.system, 8, 0, 1)
-    letkf.a_forecast = letkf.a
-    out = letkf.update(rows, HX, y)
-    ref = etkf_analysis(rows, HX, y, letkf.r_inv, letkf.inflation)
+    rows, HX, y = _random_inputs(letkf.plant, 8, 0, 1)
+    out = update(letkf, rows, HX, y)
+    ref = etkf_analysis(rows, HX, y, letkf.r_inv, letkf.cfg.inflation)
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-10)
 
 
@@ -304,16 +291,16 @@ def _single_domain(configs, **over):
 def test_single_domain_update_equals_etkf(configs, blocks):
     letkf = _single_domain(configs, piston="none", inflation=1.07, model_noise=0.03)
     etkf = make(configs, "etkf", inflation=1.07, model_noise=0.03)
-    g = letkf.system.geometry
+    g = letkf.plant.geometry
     assert np.array_equal(letkf.dec.subaps[0], np.arange(g.n_valid_subaps))       # the region is every subap
     assert np.array_equal(letkf.dec.actuators[0], np.arange(g.n_actuators))
     for seed in range(3):
-        rows, HX, y = _random_inputs(letkf.system, 16, seed, blocks)
-        out_l, out_e = letkf.update(rows, HX, y), etkf.update(rows, HX, y)
+        rows, HX, y = _random_inputs(letkf.plant, 16, seed, blocks)
+        out_l, out_e = update(letkf, rows, HX, y), update(etkf, rows, HX, y)
         assert out_l.shape == rows.shape
         torch.testing.assert_close(out_l, out_e, rtol=0, atol=1e-10)
         # and the ETKF's update is the documented analysis with r_inv = 1 / (noise_variance + model_noise)
-        r_inv = torch.full((g.n_slopes,), 1.0 / (letkf.system.noise_variance + 0.03), dtype=F64)
+        r_inv = torch.full((g.n_slopes,), 1.0 / (letkf.plant.noise_variance + 0.03), dtype=F64)
         torch.testing.assert_close(out_e, etkf_analysis(rows, HX, y, r_inv, 1.07), rtol=0, atol=1e-12)
 
 
@@ -322,13 +309,13 @@ def test_single_domain_filter_steps_equal_etkf(configs, localisation):
     """Same seed, same sampler: a few whole filter steps give the same ensembles and commands."""
     letkf = _single_domain(configs, piston="none", members=12, noise_localisation=localisation)
     etkf = make(configs, "etkf", members=12, noise_localisation=localisation)
-    torch.testing.assert_close(letkf.X, etkf.X, rtol=0, atol=0)
+    torch.testing.assert_close(letkf.forecast.X, etkf.forecast.X, rtol=0, atol=0)
     gen = torch.Generator().manual_seed(5)
     for _ in range(5):
         y = 2.0 * torch.randn(letkf.p, generator=gen, dtype=F64)
         u_l, u_e = letkf.step(y), etkf.step(y)
         torch.testing.assert_close(u_l, u_e, rtol=0, atol=1e-10)
-        torch.testing.assert_close(letkf.X, etkf.X, rtol=0, atol=1e-10)
+        torch.testing.assert_close(letkf.forecast.X, etkf.forecast.X, rtol=0, atol=1e-10)
 
 
 # ---------------------------------------------------------------------------------------------------- 3. oracle
@@ -338,8 +325,8 @@ def _domain_loop(controller, rows, HX, y, inflation, r_var, dec=None):
     """Per domain: its actuators (both blocks when rows has 2 n_act), its region's x and y slopes, the unpadded
     local etkf_analysis, written back to the domain's rows."""
     dec = controller.dec if dec is None else dec
-    n = controller.system.geometry.n_actuators
-    ns = controller.system.geometry.n_valid_subaps
+    n = controller.plant.geometry.n_actuators
+    ns = controller.plant.geometry.n_valid_subaps
     blocks = rows.shape[0] // n
     r_inv = torch.full((2 * ns,), 1.0 / r_var, dtype=rows.dtype)
     out = torch.full_like(rows, float("nan"))
@@ -358,12 +345,12 @@ def test_batched_update_equals_domain_loop(configs, telescope, blocks, inflation
     letkf = make(configs, "letkf", tel, piston="none", taper=None, inflation=inflation, model_noise=0.05,
                  members=10)
     assert letkf.dec.n_domains == {"t4": 4, "8m": 9}[telescope]
-    r_var = letkf.system.noise_variance + 0.05
+    r_var = letkf.plant.noise_variance + 0.05
     for seed in range(2):
-        rows, HX, y = _random_inputs(letkf.system, 10, 10 + seed, blocks)
+        rows, HX, y = _random_inputs(letkf.plant, 10, 10 + seed, blocks)
         ref = _domain_loop(letkf, rows, HX, y, inflation, r_var)
         assert torch.isfinite(ref).all()                     # every row belongs to some domain
-        out = letkf.update(rows, HX, y)
+        out = update(letkf, rows, HX, y)
         torch.testing.assert_close(out, ref, rtol=0, atol=1e-10)
         # the local analyses differ from the global one (the test would be void otherwise)
         assert float((out - etkf_analysis(rows, HX, y, letkf.r_inv, inflation)).abs().max()) > 1e-3
@@ -376,11 +363,11 @@ def test_two_partitions_average_the_shifted_analyses(configs):
     assert len(letkf.decs) == 2 and letkf.n_domains == sum(d.n_domains for d in letkf.decs)
     first = {tuple(a) for a in letkf.decs[0].actuators}
     assert not any(tuple(a) in first for a in letkf.decs[1].actuators)      # the second partition really moved
-    r_var = letkf.system.noise_variance
+    r_var = letkf.plant.noise_variance
     for blocks in (2, 1):
-        rows, HX, y = _random_inputs(letkf.system, 10, 3, blocks)
+        rows, HX, y = _random_inputs(letkf.plant, 10, 3, blocks)
         ref = 0.5 * sum(_domain_loop(letkf, rows, HX, y, 1.0, r_var, dec) for dec in letkf.decs)
-        torch.testing.assert_close(letkf.update(rows, HX, y), ref, rtol=0, atol=1e-10)
+        torch.testing.assert_close(update(letkf, rows, HX, y), ref, rtol=0, atol=1e-10)
 
 
 def test_taper(configs):
@@ -391,10 +378,10 @@ def test_taper(configs):
     plain = make(configs, "letkf", SYS_8M, piston="none", taper=None)
     huge = make(configs, "letkf", SYS_8M, piston="none", taper=1e7)
     tapered = make(configs, "letkf", SYS_8M, piston="none", taper=1.0)
-    rows, HX, y = _random_inputs(plain.system, 10, 3, 2)
-    torch.testing.assert_close(huge.update(rows, HX, y), plain.update(rows, HX, y), rtol=0, atol=1e-10)
-    assert float((tapered.update(rows, HX, y) - plain.update(rows, HX, y)).abs().max()) > 1e-3
-    g = plain.system.geometry
+    rows, HX, y = _random_inputs(plain.plant, 10, 3, 2)
+    torch.testing.assert_close(update(huge, rows, HX, y), update(plain, rows, HX, y), rtol=0, atol=1e-10)
+    assert float((update(tapered, rows, HX, y) - update(plain, rows, HX, y)).abs().max()) > 1e-3
+    g = plain.plant.geometry
     w = tapered.r_inv_local * tapered.r_var                                                # the weights
     squares = 0
     for b, (acts, subs) in enumerate(zip(tapered.dec.actuators, tapered.dec.subaps)):
@@ -432,7 +419,7 @@ def _smooth_phase(geometry):
 def test_piston_least_squares_recovers_offsets(configs, telescope):
     tel = SYS_8M if telescope == "8m" else ("telescope=16m", "sim.steps=1", "sim.burn_in=0")
     letkf = make(configs, "letkf", tel, piston="remove", members=4)
-    system = letkf.system
+    system = letkf.plant
     g = system.geometry
     B = letkf.dec.n_domains
     assert B == {"8m": 9, "16m": 25}[telescope]
@@ -460,17 +447,16 @@ def test_piston_removal_inside_update(configs, blocks, in_loop):
     piston correction: smooth + E c_true + E c = smooth (+ a global constant) in both blocks, or, with
     piston_in_loop = false, the ensemble untouched and the correction kept as offsets."""
     letkf = make(configs, "letkf", SYS_8M, piston="remove", piston_in_loop=in_loop, members=6)
-    g = letkf.system.geometry
+    g = letkf.plant.geometry
     n, B = g.n_actuators, letkf.dec.n_domains
     smooth = _smooth_phase(g)
     c_true = torch.linspace(-1.0, 1.0, B, dtype=F64)
     c_true = c_true[torch.randperm(B, generator=torch.Generator().manual_seed(0))]
     mean = smooth + letkf.E @ c_true
     rows = mean.repeat(blocks)[:, None].repeat(1, 6)
-    HX = letkf.system.fried.apply(rows[-n:])
-    y = letkf.system.fried.apply(smooth)
-    letkf.a_forecast = 0.9
-    out = letkf.update(rows, HX, y)
+    HX = letkf.plant.fried.apply(rows[-n:])
+    y = letkf.plant.fried.apply(smooth)
+    out, offset = letkf.transform(rows, HX, y, 0.9)
     if in_loop:
         for j in range(blocks):
             blk = out[j * n:(j + 1) * n]
@@ -478,7 +464,7 @@ def test_piston_removal_inside_update(configs, blocks, in_loop):
             assert float((d - d.mean()).abs().max()) < 1e-6 * float(c_true.abs().max())
     else:
         torch.testing.assert_close(out, rows, rtol=0, atol=1e-12)
-        shift = letkf.offsets / (0.9 if blocks == 1 else 1.0)
+        shift = offset / (0.9 if blocks == 1 else 1.0)
         d = shift + letkf.E @ c_true
         assert float((d - d.mean()).abs().max()) < 1e-6 * float(c_true.abs().max())
 
@@ -503,9 +489,10 @@ def test_piston_post_processing_predicts_like_in_loop_after_one_step(configs, lo
 def piston_runs(configs):
     out = {}
     for piston in ("remove", "none"):
-        # the AR1 model with a = 0.98: a shorter model memory, where unremoved differential pistons grow to ~10x the residual
+        # the AR1 model with a = 0.98: a shorter model memory, where unremoved differential pistons grow to
+        # ~10x the residual
         letkf = make(configs, "letkf", SYS_8M, piston=piston, members=32, ar1=0.98, driving_noise="ar1")
-        out[piston] = run_loop(letkf.system, letkf, 600, seed=0, log_interval=100)
+        out[piston] = run_loop(configs.system_of(letkf), letkf, 600, seed=0, log_interval=100)
     return out
 
 
@@ -522,6 +509,11 @@ def test_piston_removal_closes_the_loop(piston_runs):
 # ---------------------------------------------------------------------------------------------------- 5. sampler
 
 
+def VonKarmanSampler(geometry, r0, L0, device, dtype, method):
+    """The sampler of Sigma_phi the turbulence model uses for initial ensembles."""
+    return CirculantSampler(geometry, von_karman_fn(r0, L0), L0, device, dtype, method)
+
+
 def _vk(geometry):
     xy = geometry.actuator_xy
     dist = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
@@ -531,11 +523,11 @@ def _vk(geometry):
 @pytest.mark.parametrize("diameter, n_subaps", [(8.0, 16), (16.0, 32)])
 def test_sampler_covariance_is_von_karman(diameter, n_subaps):
     g = build_geometry(diameter, n_subaps, 10, 0.5)
-    s = VonKarmanSampler(g, R0, L0, "cpu", F64)
+    s = VonKarmanSampler(g, R0, L0, "cpu", F64, "auto")
     assert s.clipped_fraction == 0.0
     assert s.T >= 2 * (n_subaps + 1) and s.T * g.pitch >= 2.5 * L0      # exact minimum-image distances
     truth = _vk(g)
-    cov = s.covariance.numpy()
+    cov = s.covariance().numpy()
     assert np.abs(cov - truth).max() < 1e-10 * np.abs(truth).max()
 
 
@@ -592,7 +584,7 @@ def _stat_checks(geometry, S, Sigma, N, z=5.0):
 @pytest.mark.parametrize("method", ["fft", "cholesky"])
 def test_sampler_empirical_covariance(draws, geom8, method):
     s, X = draws[method]
-    Sigma = s.covariance.numpy()
+    Sigma = s.covariance().numpy()
     N = X.shape[1]
     assert X.shape == (geom8.n_actuators, N)
     S = X @ X.T / N
@@ -611,8 +603,8 @@ def test_sampler_empirical_covariance(draws, geom8, method):
 
 def test_sampler_methods_agree(draws, geom8):
     (s1, X1), (s2, X2) = draws["fft"], draws["cholesky"]
-    assert torch.equal(s1.covariance, s2.covariance)
-    Sigma = s1.covariance.numpy()
+    assert torch.equal(s1.covariance(), s2.covariance())
+    Sigma = s1.covariance().numpy()
     N1, N2 = X1.shape[1], X2.shape[1]
     S1, S2 = X1 @ X1.T / N1, X2 @ X2.T / N2
     d = np.diag(Sigma)
@@ -633,7 +625,7 @@ def test_fft_real_and_imaginary_members_are_independent(geom8):
     pairs = [(X[:, k * 500: k * 500 + 250], X[:, k * 500 + 250: (k + 1) * 500]) for k in range(h // 250)]
     x = np.concatenate([p[0] for p in pairs], axis=1)
     z = np.concatenate([p[1] for p in pairs], axis=1)
-    Sigma = s.covariance.numpy()
+    Sigma = s.covariance().numpy()
     grid = geom8.actuator_index_grid
     right = np.zeros_like(Sigma)                                       # non-symmetric: i -> right neighbour
     a, b = grid[:, :-1], grid[:, 1:]
@@ -671,15 +663,15 @@ def lg_run(configs):
     observable and decorrelates only as a^h, which would dominate the statistics of one chain)."""
     etkf = make(configs, "etkf", members=LG_MEMBERS, driving_noise="ar1")
     kf = make(configs, "kf", driving_noise="ar1")
-    system = etkf.system
+    plant = etkf.plant
     a = kf.a                      # the configured default; the data below are drawn with it
-    assert etkf.a == a
-    n = system.geometry.n_actuators
-    Sigma = etkf.model.sigma.covariance.numpy()
+    assert etkf.model.a == a
+    n = plant.geometry.n_actuators
+    Sigma = etkf.model.sigma.covariance().numpy()
     L = torch.as_tensor(np.linalg.cholesky(Sigma))
-    D = system.fried.dense()
-    dm_slopes = lambda u: system.wfs.slopes(system.dm.surface(u))  # noqa: E731   (the physical S N u)
-    sq_q, sq_r = math.sqrt(1 - a * a), math.sqrt(system.noise_variance)
+    D = plant.fried.dense()
+    dm_slopes = lambda u: plant.wfs.slopes(plant.dm.surface(u))  # noqa: E731   (the physical S N u)
+    sq_q, sq_r = math.sqrt(1 - a * a), math.sqrt(plant.noise_variance)
     gen = torch.Generator().manual_seed(20240611)
     randn = lambda *shape: torch.randn(*shape, generator=gen, dtype=F64)  # noqa: E731
     phi_prev = L @ randn(n)
@@ -698,7 +690,7 @@ def lg_run(configs):
                 e = phi - ctrl.prediction()
                 e = e - e.mean()
                 err[name] += float(e @ e)
-            Xp = etkf.X[:n] - etkf.X[:n].mean(dim=1, keepdim=True)
+            Xp = etkf.forecast.X[:n] - etkf.forecast.X[:n].mean(dim=1, keepdim=True)
             Xp = Xp - Xp.mean(dim=0, keepdim=True)
             spread += float(Xp.square().sum()) / (LG_MEMBERS - 1)
             count += 1
@@ -726,7 +718,7 @@ def test_ensemble_spread_is_consistent_with_its_error(lg_run):
 def test_no_noise_localisation_diverges_with_a_logger(configs, name):
     ctrl = make(configs, name, SYS_8M, members=16, noise_localisation=False)
     with pytest.raises(DivergenceError, match=r"divergence_ratio|non-finite"):
-        run_loop(ctrl.system, ctrl, 300, seed=0, log_interval=20, logger=_Log())
+        run_loop(configs.system_of(ctrl), ctrl, 300, seed=0, log_interval=20, logger=_Log())
     assert ctrl.k <= 300
 
 
@@ -735,19 +727,19 @@ def test_no_noise_localisation_diverges_without_a_logger(configs):
     logger must stop this diverging filter too (its residual reaches ~1e32 rad^2 by frame 400, still finite)."""
     ctrl = make(configs, "etkf", SYS_8M, members=16, noise_localisation=False)
     with pytest.raises(DivergenceError, match=r"divergence_ratio|non-finite"):
-        run_loop(ctrl.system, ctrl, 300, seed=0, log_interval=20)
+        run_loop(configs.system_of(ctrl), ctrl, 300, seed=0, log_interval=20)
 
 
 def test_spread_collapse_is_detected(configs):
     ctrl = make(configs, "etkf", SYS_8M, members=16, collapse_ratio=0.999)
     with pytest.raises(DivergenceError, match=r"collapsed.*inflation"):
-        run_loop(ctrl.system, ctrl, 100, seed=0, log_interval=20, logger=_Log())
+        run_loop(configs.system_of(ctrl), ctrl, 100, seed=0, log_interval=20, logger=_Log())
 
 
 def test_non_finite_ensemble_is_detected(configs):
     ctrl = make(configs, "etkf", members=8)
     assert set(ctrl.scalars()) >= {"spread", "innovation_ratio"}
-    ctrl.X[3, 2] = float("nan")
+    ctrl.forecast.X[3, 2] = float("nan")
     with pytest.raises(DivergenceError, match="non-finite"):
         ctrl.scalars()
 
@@ -759,7 +751,7 @@ def test_normal_run_does_not_raise(configs, model, bound):
     a = {"ar1": 0.995, "frozen_flow": 0.999}[model]
     ctrl = make(configs, "etkf", SYS_8M, members=16, collapse_ratio=1e-9, driving_noise=model, ar1=a)
     log = _Log()
-    result = run_loop(ctrl.system, ctrl, 200, seed=0, log_interval=20, logger=log)
+    result = run_loop(configs.system_of(ctrl), ctrl, 200, seed=0, log_interval=20, logger=log)
     assert len(log.scalars) == 10
     assert all(math.isfinite(v["spread"]) and v["spread"] > 0 and v["innovation_ratio"] < 100
                for _, v in log.scalars)
@@ -777,13 +769,13 @@ def test_normal_run_does_not_raise(configs, model, bound):
     ("letkf", {"domains_per_side": 0}, "controller.domains_per_side"),
     ("letkf", {"margin": -1}, "controller.margin"),
     ("letkf", {"min_actuators": 0}, "controller.min_actuators"),
-    ("letkf", {"piston_in_loop": "yes"}, "controller.piston_in_loop"),
+    ("letkf", {"piston_in_loop": "maybe"}, "controller.piston_in_loop"),
     ("letkf", {"taper": 0.0}, "controller.taper"),
-    ("etkf", {"sampler": "svd"}, "controller.sampler"),
-    ("etkf", {"noise_localisation": "yes"}, "controller.noise_localisation"),
+    ("etkf", {"sampler": "svd"}, "model.sampler"),
+    ("etkf", {"noise_localisation": "maybe"}, "controller.noise_localisation"),
     ("etkf", {"collapse_ratio": 1.0}, "controller.collapse_ratio"),
     ("etkf", {"divergence_ratio": 1.0}, "controller.divergence_ratio"),
-    ("etkf", {"ar1": 1.0}, "controller.ar1"),
+    ("etkf", {"ar1": 1.0}, "model.ar1"),
     ("etkf", {"domains_per_side": 2}, "controller.domains_per_side"),       # an LETKF field on the ETKF
 ])
 def test_config_errors_name_the_field(configs, name, over, field):
@@ -811,21 +803,16 @@ def test_letkf_update_cuda_equals_cpu(configs, blocks):
     cpu = make(configs, "letkf", SYS_8M, piston="remove", members=24)
     gpu_tel = SYS_8M + ("sim.device=cuda",)
     gpu = make(configs, "letkf", gpu_tel, piston="remove", members=24)
-    assert gpu.system.device.type == "cuda"
-    rows, HX, y = _random_inputs(cpu.system, 24, 7, blocks)
-    cpu.a_forecast = gpu.a_forecast = 0.98
-    out_cpu = cpu.update(rows, HX, y)
-    out_gpu = gpu.update(rows.cuda(), HX.cuda(), y.cuda()).cpu()
+    assert gpu.plant.device.type == "cuda"
+    rows, HX, y = _random_inputs(cpu.plant, 24, 7, blocks)
+    out_cpu = update(cpu, rows, HX, y)
+    out_gpu = update(gpu, rows.cuda(), HX.cuda(), y.cuda()).cpu()
     torch.testing.assert_close(out_gpu, out_cpu, rtol=0, atol=1e-8)
 
 
 def test_letkf_float32_closed_loop_stays_stable(tmp_path):
     """float32 end to end: the piston least squares must not invert the global-piston null space."""
-    from aotorch.config import compose as compose_run, parse_config
-    from aotorch.controllers import build_controller
-    from aotorch.system import build_system
-    cfg = parse_config(compose_run(["controller=letkf", "controller.members=32", "sim.dtype=float32",
-                                "sim.steps=300", "sim.burn_in=100", f"sim.cache_dir={tmp_path}"]))
-    system = build_system(cfg)
-    result = run_loop(system, build_controller(system, cfg.controller), 300, log_interval=50)
+    built = build_run(load_run(tmp_path, ["controller=letkf", "controller.members=32", "sim.dtype=float32",
+                                          "sim.steps=300", "sim.burn_in=100"]))
+    result = run_loop(built.system, built.controller, 300, log_interval=50)
     assert float(result.sigma2[100:].double().mean()) < 1.0

@@ -1,5 +1,4 @@
 """Geometry counts, the Fried model D, the geometric Shack-Hartmann and the DM against exact truths."""
-import math
 
 import numpy as np
 import pytest
@@ -26,7 +25,9 @@ def test_actuators_are_fried_corners():
     # every valid actuator touches at least one valid subaperture
     v = g.valid_subaps
     touched = np.zeros_like(g.valid_actuators)
-    touched[:-1, :-1] |= v; touched[1:, :-1] |= v; touched[:-1, 1:] |= v; touched[1:, 1:] |= v
+    for dr in (0, 1):
+        for dc in (0, 1):
+            touched[dr:dr + v.shape[0], dc:dc + v.shape[1]] |= v
     assert (touched == g.valid_actuators).all()
 
 
@@ -81,7 +82,6 @@ def test_dm_coupling_and_separability(g8):
     u = torch.zeros(241, dtype=torch.float64)
     u[i] = 1.0
     surf = dm.surface(u)
-    q = g8.pixels_per_subap
     ps = g8.pixel_scale
     x_pix = (torch.arange(g8.n_pix, dtype=torch.float64) + 0.5 - g8.n_pix / 2) * ps
     xa, ya = (c - 8) * g8.pitch, (r - 8) * g8.pitch

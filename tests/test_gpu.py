@@ -3,9 +3,8 @@ import pytest
 import torch
 
 from aotorch.config import compose, parse_config
-from aotorch.controllers import build_controller
 from aotorch.loop import run_loop
-from aotorch.system import build_system
+from aotorch.run import build_run
 
 pytestmark = [pytest.mark.gpu,
               pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
@@ -14,8 +13,8 @@ pytestmark = [pytest.mark.gpu,
 def _run(device, controller, steps, tmp_path, extra=()):
     cfg = parse_config(compose([f"controller={controller}", f"sim.device={device}", f"sim.steps={steps}",
                                 "sim.burn_in=50", f"sim.cache_dir={tmp_path}", *extra]))
-    system = build_system(cfg)
-    return run_loop(system, build_controller(system, cfg.controller, seed=0), steps, seed=0)
+    built = build_run(cfg)
+    return run_loop(built.system, built.controller, steps, seed=0)
 
 
 def test_kf_run_on_cuda_equals_cpu(tmp_path):

@@ -1,6 +1,6 @@
 """The stationary Kalman filter (aotorch.controllers.kalman) against independent truths.
 
-Model (aotorch.controllers.ar1): x_k = [phi_k; phi_{k-1}], A1 = [[a I, 0], [I, 0]], Q_aug = blockdiag((1 - a^2)
+Model (aotorch.turbulence_model): x_k = [phi_k; phi_{k-1}], A1 = [[a I, 0], [I, 0]], Q_aug = blockdiag((1 - a^2)
 Sigma, 0), C = [0 D], R = r I. The package solves the n_act-sized Riccati equation of P and claims that the
 augmented 2 n_act DARE solution is Sigma_aug = [[a^2 P + Q, a P], [a P, P]] with gain H = [a K; K]. The truths
 used here: scipy's DARE solver, the Riccati equation itself, an independent reimplementation of the prediction
@@ -9,7 +9,6 @@ own model (with a tolerance derived from the exact variance of the estimator), a
 predictor among linear predictors (a two-frame-delay integrator family, empirically and by a Lyapunov equation).
 """
 
-import ctypes
 import math
 import os
 
@@ -23,19 +22,23 @@ from aotorch.config import ConfigError, parse_config
 from aotorch.controllers.kalman import KalmanFilter, augmented_gain, reduced_riccati
 from aotorch.geometry import build_geometry
 from aotorch.linalg import RiccatiError
-from aotorch.system import build_system
+from aotorch.run import build_system, build_turbulence_model
 from aotorch.wfs import FriedModel
 
 R0, L0, NOISE = 0.525, 25.0, 0.1
 
+KF_CFG = {"name": "kf", "model_noise": 0.0, "mode": "stale", "retune_tolerance": 0.02, "tol": 1e-10, "max_iter": 60}
+MODEL = {"driving_noise": "ar1", "ar1": 0.98, "horizon": 20, "sampler": "fft"}
+MODEL_KEYS = set(MODEL)
 
-KF_CFG = {"name": "kf", "ar1": 0.98, "driving_noise": "ar1", "horizon": 20, "model_noise": 0.0, "mode": "stale",
-          "retune_tolerance": 0.02, "tol": 1e-10, "max_iter": 60}
 
-
-def _run_config(noise_variance=NOISE, r0=R0, cache_dir=None, **controller):
+def _run_config(noise_variance=NOISE, r0=R0, cache_dir=None, **fields):
+    """A plain config dict of a small 4 m telescope; ``fields`` go to the model group (ar1, driving_noise, ...)
+    or the controller."""
     ctrl = dict(KF_CFG)
-    ctrl.update(controller)
+    model = dict(MODEL)
+    for key, value in fields.items():
+        (model if key in MODEL_KEYS else ctrl)[key] = value
     return {
         "telescope": {"name": "t4", "diameter": 4.0, "n_subaps": 8, "pixels_per_subap": 10,
                       "transmission_threshold": 0.5},
@@ -45,7 +48,8 @@ def _run_config(noise_variance=NOISE, r0=R0, cache_dir=None, **controller):
         "sim": {"steps": 10, "burn_in": 0, "seed": 0, "device": "cpu", "dtype": "float64", "log_interval": 100,
                 "image_interval": 0, "progress": False, "cache_dir": cache_dir},
         "wfs": {"noise_variance": noise_variance, "model": "fried"},
-        "dm": {"coupling": 0.3},
+        "dm": {"coupling": 0.3, "fit": None},
+        "model": model,
         "controller": ctrl,
     }
 
@@ -54,10 +58,11 @@ def _system(**kw):
     return build_system(parse_config(_run_config(**kw)))
 
 
-def _kf_cfg(**kw):
-    cfg = dict(KF_CFG)
-    cfg.update(kw)
-    return cfg
+def _kf(system=None, **kw):
+    """A KalmanFilter on ``system`` (default: the one of the config) for the config of ``kw``."""
+    run = parse_config(_run_config(**kw))
+    system = system or build_system(run)
+    return KalmanFilter(system.plant, run.controller, model=build_turbulence_model(run, system.plant))
 
 
 def _rel(a, b):
@@ -88,53 +93,6 @@ def _scipy_sigma_gain(a, D, Sigma, r):
     S = 0.5 * (S + S.T)
     H = S @ C.T @ np.linalg.inv(C @ S @ C.T + R)
     return S, H
-
-
-def _openblas_thread_setters():
-    """(get, set) pairs of every OpenBLAS loaded in this process (numpy's and scipy's), found the way
-    threadpoolctl does; empty where none can be found (then nothing is changed)."""
-    pairs = []
-    try:
-        with open("/proc/self/maps") as maps:
-            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
-    except OSError:
-        return pairs
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for prefix in ("scipy_", ""):
-            for suffix in ("64_", "_64_", ""):
-                get = getattr(lib, f"{prefix}openblas_get_num_threads{suffix}", None)
-                put = getattr(lib, f"{prefix}openblas_set_num_threads{suffix}", None)
-                if get is not None and put is not None:
-                    pairs.append((get, put))
-                    break
-            else:
-                continue
-            break
-    return pairs
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _single_threaded():
-    """This module runs ~10^5 small sequential matrix products and a few 100-300 sized factorizations: thread
-    pools only add overhead there, and on a busy machine their spin-waiting threads multiply the run time
-    (measured: 78 s instead of 19 s at a load of 4.5 on 2 cores). One thread for torch and OpenBLAS while the
-    module runs; the previous settings are restored afterwards."""
-    old_torch = torch.get_num_threads()
-    setters = _openblas_thread_setters()
-    old_blas = [get() for get, _ in setters]
-    torch.set_num_threads(1)
-    for _, put in setters:
-        put(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old_torch)
-        for (_, put), n in zip(setters, old_blas):
-            put(n)
 
 
 @pytest.fixture(scope="module")
@@ -189,8 +147,8 @@ def test_augmented_solution_and_gain(geom, D, a):
 def test_controller_gain_matches_scipy(system, geom, D):
     """The controller's stored A1 H and P equal those of the scipy DARE of its own model."""
     a = 0.98
-    kf = KalmanFilter(system, _kf_cfg())
-    Sigma = kf.model.sigma.covariance.numpy()
+    kf = _kf(system)
+    Sigma = kf.model.sigma.covariance().numpy()
     assert _rel(Sigma, _vk_sigma(geom)) < 1e-10     # the sampler is exact here (clipped_fraction 0)
     assert _rel(kf.D.numpy(), D) == 0.0
     S_ref, H_ref = _scipy_sigma_gain(a, D, Sigma, NOISE)
@@ -238,21 +196,21 @@ def lg_run(system, request):
     (fed y_k - M_int u_{k-2}) and the integrators phi_hat_{k+1} = phi_hat_k + g Rec (y_k - D phi_hat_{k-1}) on
     INT_CHAINS chains. The oracle's matrices come from numpy / scipy, the loop runs in float64 torch."""
     a = A_SIM
-    kf = KalmanFilter(system, _kf_cfg(ar1=a, driving_noise=request.param))
+    kf = _kf(system, ar1=a, driving_noise=request.param)
     D = kf.D.numpy()
     p, n = D.shape
     # both models are x_{k+1} = a x_k + v, Cov v = Q: with Sigma = Q / (1 - a^2) (the stationary covariance;
     # Sigma_phi itself for ar1) every formula below holds for either
     Sigma = kf.model.driving_covariance().numpy() / (1 - a * a)
-    r = system.noise_variance
+    r = system.plant.noise_variance
     A1, C, _, _ = _augmented(a, D, Sigma, r)
     Sa, H = _scipy_sigma_gain(a, D, Sigma, r)
     Rec = np.linalg.pinv(D, rcond=1e-10)
     t = lambda m: torch.tensor(m, dtype=torch.float64)  # noqa: E731
     A1_t, C_t, A1H_t, D_t, Rec_t = t(A1), t(C), t(A1 @ H), t(D), t(Rec)   # oracle gain: scipy's, not the package's
     L_t = t(np.linalg.cholesky(Sigma))
-    F_fit = system.fit_matrix
-    M_int = system.interaction_matrix
+    F_fit = system.plant.fit_matrix
+    M_int = system.plant.interaction_matrix
     sq_q, sq_r = math.sqrt(1 - a * a), math.sqrt(r)
 
     rng = np.random.default_rng(20240611)
@@ -386,13 +344,12 @@ def test_kalman_beats_every_delayed_integrator(lg_run):
 
 def test_riccati_cache(tmp_path):
     system = _system(cache_dir=str(tmp_path))
-    cache_dir = system.config.sim.cache_dir
-    assert cache_dir == str(tmp_path)
-    first = KalmanFilter(system, _kf_cfg(), cache_dir=cache_dir)
+    assert system.plant.cache.directory == str(tmp_path)
+    first = _kf(system, cache_dir=str(tmp_path))
     assert first.summary()["riccati_cache_hit"] is False
     files = [f for f in os.listdir(tmp_path) if f.endswith(".pt")]
     assert len(files) == 1 and files[0].startswith("kf-")
-    second = KalmanFilter(system, _kf_cfg(), cache_dir=cache_dir)
+    second = _kf(system, cache_dir=str(tmp_path))
     summary = second.summary()
     assert summary["riccati_cache_hit"] is True
     assert torch.equal(first.A1H, second.A1H)
@@ -401,7 +358,7 @@ def test_riccati_cache(tmp_path):
     assert summary["ar1"] == 0.98
     assert first.summary()["riccati_s"] > 0
     # a different model is a different entry
-    third = KalmanFilter(system, _kf_cfg(ar1=0.9), cache_dir=cache_dir)
+    third = _kf(system, cache_dir=str(tmp_path), ar1=0.9)
     assert third.summary()["riccati_cache_hit"] is False
     assert not torch.equal(third.A1H, first.A1H)
 
@@ -410,34 +367,36 @@ def test_riccati_cache(tmp_path):
 # 5. errors
 # ---------------------------------------------------------------------------------------------------------------
 
-def test_zero_noise_is_singular():
-    system = _system(noise_variance=0.0)
-    with pytest.raises(RiccatiError, match="singular"):
-        KalmanFilter(system, _kf_cfg(model_noise=0.0))
+def test_zero_noise_is_a_config_error_naming_the_noise():
+    with pytest.raises(ConfigError, match=r"wfs\.noise_variance"):
+        _kf(noise_variance=0.0, model_noise=0.0)
     # model noise alone makes R positive definite
-    kf = KalmanFilter(system, _kf_cfg(model_noise=0.1))
+    kf = _kf(noise_variance=0.0, model_noise=0.1)
     assert torch.isfinite(kf.A1H).all()
+    # the solver itself refuses R = 0
+    with pytest.raises(RiccatiError, match="singular"):
+        reduced_riccati(0.98, kf.D, torch.eye(kf.n_act, dtype=torch.float64), 0.0, 1e-10, 60)
 
 
 @pytest.mark.parametrize("ar1", [1.0, 1.5, 0.0, -0.5])
-def test_ar1_out_of_range(system, ar1):
-    with pytest.raises(ConfigError, match=r"controller\.ar1"):
-        KalmanFilter(system, _kf_cfg(ar1=ar1))
+def test_ar1_out_of_range(ar1):
+    with pytest.raises(ConfigError, match=r"model\.ar1"):
+        _kf(ar1=ar1)
 
 
 def test_max_iter_too_small(system):
-    with pytest.raises(RiccatiError):
-        KalmanFilter(system, _kf_cfg(max_iter=1))
+    with pytest.raises(RiccatiError, match=r"controller\.max_iter=1"):
+        _kf(system, max_iter=1)
 
 
-def test_bad_mode(system):
+def test_bad_mode():
     with pytest.raises(ConfigError, match=r"controller\.mode"):
-        KalmanFilter(system, _kf_cfg(mode="foo"))
+        _kf(mode="foo")
 
 
-def test_unknown_field(system):
-    with pytest.raises(ConfigError, match=r"controller\.gain"):
-        KalmanFilter(system, _kf_cfg(gain=0.5))
+def test_unknown_field():
+    with pytest.raises(ConfigError, match=r"controller\.gain: unknown field"):
+        _kf(gain=0.5)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -449,12 +408,12 @@ def _max_rel(a, b):
 
 
 def test_retune_changes_gain_to_the_new_model(system):
-    kf = KalmanFilter(system, _kf_cfg(mode="retune"))
+    kf = _kf(system, mode="retune")
     before = kf.A1H.clone()
     kf.turbulence_changed({"r0": 0.3, "wind_scale": 1.0})
     assert kf.summary()["retunes"] == 1
     assert _max_rel(kf.A1H, before) > 1e-3
-    direct = KalmanFilter(_system(r0=0.3), _kf_cfg(mode="stale"))
+    direct = _kf(r0=0.3, mode="stale")
     assert _max_rel(kf.A1H, direct.A1H) < 1e-8
     # back to the initial parameters: the initial gain again
     kf.turbulence_changed({"r0": R0, "wind_scale": 1.0})
@@ -463,15 +422,15 @@ def test_retune_changes_gain_to_the_new_model(system):
 
 def test_retune_wind_scales_ar1(system):
     """A wind change maps a -> a^wind_scale (frozen flow); the retuned gain is that of a filter built with it."""
-    kf = KalmanFilter(system, _kf_cfg(mode="retune"))
+    kf = _kf(system, mode="retune")
     kf.turbulence_changed({"r0": R0, "wind_scale": 2.0})
     assert kf.a == pytest.approx(0.98 ** 2)
-    direct = KalmanFilter(system, _kf_cfg(ar1=0.98 ** 2))
+    direct = _kf(system, ar1=0.98 ** 2)
     assert _max_rel(kf.A1H, direct.A1H) < 1e-8
 
 
 def test_stale_keeps_gain(system):
-    kf = KalmanFilter(system, _kf_cfg(mode="stale"))
+    kf = _kf(system, mode="stale")
     before = kf.A1H.clone()
     kf.turbulence_changed({"r0": 0.3, "wind_scale": 1.0})
     assert torch.equal(kf.A1H, before)

@@ -6,38 +6,22 @@
 * determinism of the seeds on the CPU;
 * divergence detection (non-finite commands -> DivergenceError naming the first bad frame).
 
-The configs are composed from the real Hydra tree under conf/ with hydra's compose API and validated with
-aotorch.config.parse_config (sim.cache_dir points into a pytest tmp dir: ${hydra:runtime.cwd} only resolves
-inside an app).
+The configs are composed from the real Hydra tree under conf/ and validated (conftest.load_run).
 """
 from __future__ import annotations
 
 import dataclasses
 import math
-import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from conftest import build_system, load_run
 
-from aotorch.config import parse_config
+from aotorch.config import law_config
 from aotorch.controllers import build_controller
 from aotorch.controllers.base import Controller
 from aotorch.loop import DivergenceError, LoopResult, run_loop
-from aotorch.system import build_system
-
-CONF_DIR = str((Path(__file__).resolve().parent.parent / "conf").resolve())
-
-
-def load_config(cache_dir: Path, overrides: list[str] = ()):
-    """Compose conf/config.yaml with ``overrides`` and validate it (a RunConfig)."""
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="config",
-                      overrides=[f"sim.cache_dir={cache_dir}", "sim.progress=false", *overrides])
-    return parse_config(OmegaConf.to_container(cfg, resolve=True))
 
 
 def pupil_variance(phase: torch.Tensor, pupil: torch.Tensor) -> float:
@@ -48,6 +32,8 @@ def pupil_variance(phase: torch.Tensor, pupil: torch.Tensor) -> float:
 
 class StaticAtmosphere:
     """A frozen phase: the same phi every frame (or only at frame 0 when ``impulse``)."""
+
+    r0 = 0.525
 
     def __init__(self, phi: torch.Tensor, impulse: bool = False):
         self.phi, self.impulse, self.k = phi, impulse, 0
@@ -71,7 +57,7 @@ class NaNAfter(Controller):
     name = "nan-after"
 
     def __init__(self, system, bad_step: int):
-        super().__init__(system, {})
+        super().__init__(system.plant, None)
         self.bad_step = bad_step
         self.reset()
 
@@ -91,24 +77,9 @@ class NaNAfter(Controller):
 STEPS, BURN_IN = 500, 100
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The 8 m loop is small mat-vec work: intra-op threads only add overhead, and on a busy 2-core machine they
-    slow it down by an order of magnitude. Results do not depend on this (determinism is checked as set)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("cache")
-
-
 @pytest.fixture(scope="module")
 def run_cfg(cache_dir):
-    return load_config(cache_dir, [f"sim.steps={STEPS}", f"sim.burn_in={BURN_IN}", "controller.gain=0.4"])
+    return load_run(cache_dir, [f"sim.steps={STEPS}", f"sim.burn_in={BURN_IN}", "controller.gain=0.4"])
 
 
 @pytest.fixture(scope="module")
@@ -127,9 +98,9 @@ def static_phi(system) -> torch.Tensor:
 
 @pytest.fixture(scope="module")
 def closed_and_open(system, run_cfg):
-    integ = build_controller(system, run_cfg.controller, seed=0)
+    integ = build_controller(system.plant, run_cfg.controller, seed=0)
     closed = run_loop(system, integ, STEPS, seed=0)
-    none = build_controller(system, {"name": "none"})
+    none = build_controller(system.plant, law_config("none"))
     opened = run_loop(system, none, STEPS, seed=0)
     return closed, opened
 
@@ -139,12 +110,12 @@ def closed_and_open(system, run_cfg):
 
 def test_composed_config_is_the_8m_integrator(run_cfg, system, cache_dir):
     assert run_cfg.telescope.name == "8m"
-    assert run_cfg.controller == {"name": "integrator", "gain": 0.4, "regularisation": 1e-3}
-    assert run_cfg.sim.noise_variance == pytest.approx(0.1)
+    assert run_cfg.controller == law_config("integrator", gain=0.4, regularisation=1e-3)
+    assert run_cfg.wfs.noise_variance == pytest.approx(0.1)
     assert run_cfg.sim.cache_dir == str(cache_dir)
-    g = system.geometry
+    g = system.plant.geometry
     assert (g.n_actuators, g.n_valid_subaps, g.n_pix) == (241, 208, 160)
-    assert system.noise_variance == pytest.approx(0.1)
+    assert system.plant.noise_variance == pytest.approx(0.1)
 
 
 # ---------------------------------------------------------------------------------------------- closed loop
@@ -184,7 +155,7 @@ def test_open_loop_controller_leaves_the_turbulence_uncorrected(closed_and_open)
 def test_open_loop_variance_is_the_pupil_variance_of_the_atmosphere(system, closed_and_open):
     _, opened = closed_and_open
     system.atmosphere.reset()
-    ref = [pupil_variance(system.atmosphere.step(), system.pupil) for _ in range(5)]
+    ref = [pupil_variance(system.atmosphere.step(), system.plant.pupil) for _ in range(5)]
     system.atmosphere.reset()
     np.testing.assert_allclose(opened.open_loop[:5].numpy(), ref, rtol=1e-12)
 
@@ -200,28 +171,36 @@ def reference_loop(system, controller, atmosphere, steps):
     u_prev = controller.zeros_command()
     res_prev = None
     out = []
+    plant = system.plant
     for _ in range(steps):
-        residual = atmosphere.step() - system.dm.surface(u_prev)
-        out.append(pupil_variance(residual, system.pupil))
-        y = torch.zeros(system.geometry.n_slopes, dtype=system.dtype) if res_prev is None \
-            else system.wfs.slopes(res_prev)
+        residual = atmosphere.step() - plant.dm.surface(u_prev)
+        out.append(pupil_variance(residual, plant.pupil))
+        y = torch.zeros(plant.geometry.n_slopes, dtype=plant.dtype) if res_prev is None \
+            else plant.wfs.slopes(res_prev)
         u_prev = controller.step(y)
         res_prev = residual
     return np.array(out)
 
 
+def replace(system, atmosphere=None, noise_variance=None):
+    """``system`` with another atmosphere and/or another (true and nominal) WFS noise variance."""
+    plant = system.plant if noise_variance is None else dataclasses.replace(system.plant,
+                                                                            noise_variance=noise_variance)
+    return dataclasses.replace(system, plant=plant, atmosphere=atmosphere or system.atmosphere)
+
+
 @pytest.fixture(scope="module")
 def static_system(system, static_phi):
-    return dataclasses.replace(system, atmosphere=StaticAtmosphere(static_phi), noise_variance=0.0)
+    return replace(system, atmosphere=StaticAtmosphere(static_phi), noise_variance=0.0)
 
 
 def integrator(system, gain=1.0):
-    return build_controller(system, {"name": "integrator", "gain": gain, "regularisation": 1e-3})
+    return build_controller(system.plant, law_config("integrator", gain=gain, regularisation=1e-3))
 
 
 def test_two_frame_delay_on_a_static_screen(static_system, static_phi):
     result = run_loop(static_system, integrator(static_system), 8, seed=0)
-    v0 = pupil_variance(static_phi, static_system.pupil)
+    v0 = pupil_variance(static_phi, static_system.plant.pupil)
     assert v0 > 1.0
     np.testing.assert_allclose(result.open_loop.numpy(), v0, rtol=1e-12)
     # frames 0 and 1: nothing has been applied yet (a one-frame delay would already correct frame 1)
@@ -236,8 +215,9 @@ def test_frame2_is_exactly_one_gain1_correction(static_system, static_phi):
     ctrl = integrator(static_system)
     result = run_loop(static_system, ctrl, 3, seed=0)
     ctrl.reset()
-    u1 = ctrl.step(static_system.wfs.slopes(static_phi))
-    expected = pupil_variance(static_phi - static_system.dm.surface(u1), static_system.pupil)
+    plant = static_system.plant
+    u1 = ctrl.step(plant.wfs.slopes(static_phi))
+    expected = pupil_variance(static_phi - plant.dm.surface(u1), plant.pupil)
     assert float(result.sigma2[2]) == pytest.approx(expected, rel=1e-10)
 
 
@@ -250,9 +230,9 @@ def test_static_screen_matches_reference_recursion(static_system):
 
 def test_single_frame_impulse_response(static_system, static_phi):
     """phi only at frame 0: the DM reacts exactly at frame 2, never at frame 1."""
-    impulse = dataclasses.replace(static_system, atmosphere=StaticAtmosphere(static_phi, impulse=True))
+    impulse = replace(static_system, atmosphere=StaticAtmosphere(static_phi, impulse=True))
     result = run_loop(impulse, integrator(impulse), 6, seed=0)
-    v0 = pupil_variance(static_phi, impulse.pupil)
+    v0 = pupil_variance(static_phi, impulse.plant.pupil)
     s2 = result.sigma2.numpy()
     assert s2[0] == pytest.approx(v0, rel=1e-12)
     assert s2[1] <= 1e-20 * v0            # no command yet: the DM is flat and the turbulence is gone
@@ -264,9 +244,9 @@ def test_single_frame_impulse_response(static_system, static_phi):
 def test_noise_enters_the_measurement(static_system, static_phi):
     """With noise, y_0 = w_0 (no slopes yet), so u_0 = g R w_0 moves the DM during frame 1 by noise alone;
     the turbulence correction still arrives at frame 2."""
-    noisy = dataclasses.replace(static_system, noise_variance=0.1)
+    noisy = replace(static_system, noise_variance=0.1)
     result = run_loop(noisy, integrator(noisy), 3, seed=0)
-    v0 = pupil_variance(static_phi, noisy.pupil)
+    v0 = pupil_variance(static_phi, noisy.plant.pupil)
     assert float(result.sigma2[0]) == pytest.approx(v0, rel=1e-12)
     assert float(result.sigma2[1]) != pytest.approx(v0, rel=1e-12)   # u_0 = R w_0 != 0
     assert abs(float(result.sigma2[1]) - v0) < 0.2 * v0              # ... but it is only noise
@@ -279,7 +259,7 @@ class Recorder(Controller):
     name = "recorder"
 
     def __init__(self, system):
-        super().__init__(system, {})
+        super().__init__(system.plant, None)
         self.events = []
 
     def step(self, y):
@@ -300,7 +280,7 @@ def test_measurement_is_the_previous_frame_slopes(static_system, static_phi):
     ys = rec.ys()
     assert len(ys) == 4
     assert torch.equal(ys[0], torch.zeros_like(ys[0]))
-    s_phi = static_system.wfs.slopes(static_phi)
+    s_phi = static_system.plant.wfs.slopes(static_phi)
     assert float(s_phi.abs().max()) > 0
     for y in ys[1:]:
         torch.testing.assert_close(y, s_phi, rtol=0, atol=0)
@@ -309,8 +289,8 @@ def test_measurement_is_the_previous_frame_slopes(static_system, static_phi):
 def test_slope_noise_is_white_with_the_configured_variance(static_system):
     """Zero turbulence: y_k = w_k ~ N(0, sigma_w^2 I), independent between slopes and frames."""
     sigma_w2 = 0.1
-    flat = dataclasses.replace(static_system, noise_variance=sigma_w2,
-                               atmosphere=StaticAtmosphere(torch.zeros_like(static_system.pupil, dtype=torch.float64)))
+    flat = replace(static_system, noise_variance=sigma_w2,
+                   atmosphere=StaticAtmosphere(torch.zeros_like(static_system.plant.pupil, dtype=torch.float64)))
     rec = Recorder(flat)
     run_loop(flat, rec, 200, seed=5)
     y = torch.stack(rec.ys()).double()                                     # [200, p]
@@ -342,7 +322,7 @@ class SteppedParams(StaticAtmosphere):
 
 
 def test_turbulence_changed_is_called_once_before_the_frame(static_system, static_phi):
-    sys_ = dataclasses.replace(static_system, atmosphere=SteppedParams(static_phi, at=5))
+    sys_ = replace(static_system, atmosphere=SteppedParams(static_phi, at=5))
     rec = Recorder(sys_)
     run_loop(sys_, rec, 9, seed=0)
     kinds = [e[0] for e in rec.events]
@@ -359,9 +339,9 @@ def seeded_runs(cache_dir):
     """Two independent builds and runs with seed 3 and one with seed 4 (each from a freshly composed config)."""
     out = []
     for seed in (3, 3, 4):
-        cfg = load_config(cache_dir, ["sim.steps=300", "sim.burn_in=50", f"sim.seed={seed}"])
+        cfg = load_run(cache_dir, ["sim.steps=300", "sim.burn_in=50", f"sim.seed={seed}"])
         sys_ = build_system(cfg)
-        out.append(run_loop(sys_, build_controller(sys_, cfg.controller, seed=seed), 300, seed=seed))
+        out.append(run_loop(sys_, build_controller(sys_.plant, cfg.controller, seed=seed), 300, seed=seed))
     return out
 
 
@@ -380,13 +360,13 @@ def test_different_seed_differs(seeded_runs):
 def test_replay_on_the_same_system_is_bitwise_reproducible(system, run_cfg, closed_and_open):
     closed, _ = closed_and_open
     # the loop is causal and the atmosphere replays after reset(): a shorter rerun gives the same first frames
-    again = run_loop(system, build_controller(system, run_cfg.controller, seed=0), 60, seed=0)
+    again = run_loop(system, build_controller(system.plant, run_cfg.controller, seed=0), 60, seed=0)
     assert torch.equal(closed.sigma2[:60], again.sigma2)
 
 
 def test_loop_seed_changes_only_the_noise(system, run_cfg, closed_and_open):
     closed, _ = closed_and_open
-    other = run_loop(system, build_controller(system, run_cfg.controller, seed=0), 20, seed=1)
+    other = run_loop(system, build_controller(system.plant, run_cfg.controller, seed=0), 20, seed=1)
     assert torch.equal(other.open_loop, closed.open_loop[:20])
     # frame 0 cannot see any noise; frame 1 already sees u_0 = g R w_0
     assert torch.equal(other.sigma2[:1], closed.sigma2[:1])

@@ -1,32 +1,30 @@
-"""The turbulence model shared by the Kalman-type laws (aotorch.controllers.ar1), against independent truths.
+"""The turbulence model shared by the Kalman-type laws (aotorch.turbulence_model), against independent truths.
 
 * the frozen-flow driving noise Q_N against a direct 2-D quadrature of the Von Karman PSD times the frozen-flow
   increment filter 2 (1 - cos(2 pi N f.s)) (no Bessel functions, no covariance code);
 * its circulant embedding on the default torus is exact, and its FFT draws have covariance Q (Wishart bounds);
 * the KF built on it has the stationary gain of scipy's DARE for that Q, and retuning it for a new wind speed
   gives the filter built for the faster layers;
-* the (a, Q) pair is the same object in KF, ETKF and LETKF, and the config layer names bad values.
+* the (a, Q) pair is one object, built once per run and handed to KF, ETKF and LETKF, and the config layer names
+  bad values.
 """
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.linalg
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from conftest import load_run
 
 from aotorch.atmosphere import von_karman_psd
-from aotorch.config import ConfigError, parse_config
-from aotorch.controllers import build_controller
-from aotorch.controllers.ar1 import CirculantSampler, frozen_flow_increment_fn
+from aotorch.config import ConfigError
 from aotorch.geometry import build_geometry
-from aotorch.system import build_system
+from aotorch.run import build_run
+from aotorch.samplers import CirculantSampler
+from aotorch.turbulence_model import frozen_flow_increment_fn
 
-CONF_DIR = str((Path(__file__).resolve().parent.parent / "conf").resolve())
 R0, L0, DT = 0.525, 25.0, 0.002
 SPEEDS, DIRECTIONS, FRACTIONS = (7.5, 12.5, 15.0), (0.0, 90.0, 45.0), (0.5, 0.17, 0.33)
 F64 = torch.float64
@@ -99,7 +97,7 @@ def test_increment_embedding_is_exact(diameter, n_subaps):
     s = CirculantSampler(g, fn, L0, "cpu", F64, "fft")
     Q = _q_matrix(g)
     assert s.clipped_fraction < 1e-12
-    assert np.abs(s.covariance.numpy() - Q).max() < 1e-9 * np.abs(Q).max()
+    assert np.abs(s.covariance().numpy() - Q).max() < 1e-9 * np.abs(Q).max()
     assert np.linalg.eigvalsh(Q)[0] > 0                      # a proper covariance between actuator positions
 
 
@@ -109,7 +107,7 @@ def test_increment_sampler_draws(geom8):
     gen = torch.Generator().manual_seed(5)
     N = 4000
     X = torch.cat([s.sample(500, gen) for _ in range(N // 500)], dim=1).numpy()
-    Q = s.covariance.numpy()
+    Q = s.covariance().numpy()
     S = X @ X.T / N
     d = np.diag(Q)
     sd = np.sqrt((Q ** 2 + d[:, None] * d[None, :]) / N)        # Wishart: Var S_ij = (Q_ij^2 + Q_ii Q_jj) / N
@@ -122,45 +120,39 @@ def test_increment_sampler_draws(geom8):
 # ------------------------------------------------------------------------------------------- the laws on it
 
 
-def _config(tmp_path, overrides, telescope=tuple(T4)):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[f"sim.cache_dir={tmp_path}", "sim.progress=false", *telescope,
-                                                       *overrides])
-    return OmegaConf.to_container(cfg, resolve=True)
-
-
-def _law(tmp_path, name, *overrides):
-    run = parse_config(_config(tmp_path, [f"controller={name}", *overrides]))
-    system = build_system(run)
-    return system, build_controller(system, run.controller, cache_dir=run.sim.cache_dir)
+def _law(tmp_path, name, *overrides, telescope=tuple(T4)):
+    built = build_run(load_run(tmp_path, [f"controller={name}", *telescope, *overrides]))
+    return built.system, built.controller
 
 
 def test_default_model_is_frozen_flow_and_shared(tmp_path):
-    cfg = _config(tmp_path, [])
-    assert cfg["model"] == {"ar1": 0.999, "driving_noise": "frozen_flow", "horizon": 20}
-    laws = {name: _law(tmp_path, name)[1] for name in ("kf", "etkf", "letkf")}
+    run = load_run(tmp_path, T4)
+    assert (run.model.driving_noise, run.model.ar1, run.model.horizon) == ("frozen_flow", 0.999, 20)
+    built = {name: build_run(load_run(tmp_path, [f"controller={name}", *T4])) for name in ("kf", "etkf", "letkf")}
+    for b in built.values():
+        assert b.controller.model is b.model           # the law runs on the run's one model object
+    laws = {name: b.controller for name, b in built.items()}
     Q = laws["kf"].model.driving_covariance()
     for name in ("etkf", "letkf"):
-        assert laws[name].a == laws["kf"].a == 0.999
+        assert laws[name].model.a == laws["kf"].a == 0.999
         torch.testing.assert_close(laws[name].model.driving_covariance(), Q, rtol=1e-12, atol=0)
     assert laws["kf"].summary()["driving_noise"] == "frozen_flow"
     # the paper's experiments pin the paper's AR1 model: Q = (1 - a^2) Sigma_phi
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        paper = OmegaConf.to_container(compose(config_name="config", overrides=["experiment=paper_8m"]), resolve=True)
-    assert paper["model"]["driving_noise"] == "ar1" and paper["model"]["ar1"] == 0.995
+    paper = load_run(tmp_path, ["experiment=paper_8m"])
+    assert paper.model.driving_noise == "ar1" and paper.model.ar1 == 0.995
 
 
 def test_kf_gain_is_scipy_dare_of_the_frozen_flow_model(tmp_path):
     system, kf = _law(tmp_path, "kf", "model.ar1=0.99")
     a = kf.a
-    Q = _q_matrix(system.geometry)
+    Q = _q_matrix(system.plant.geometry)
     assert np.abs(kf.model.driving_covariance().numpy() - Q).max() < 1e-9 * np.abs(Q).max()
-    D = system.fried.dense().numpy()
+    D = system.plant.fried.dense().numpy()
     p, n = D.shape
     I, Z = np.eye(n), np.zeros((n, n))
     A1 = np.block([[a * I, Z], [I, Z]])
     C = np.hstack([np.zeros((p, n)), D])
-    R = system.noise_variance * np.eye(p)
+    R = system.plant.noise_variance * np.eye(p)
     S = scipy.linalg.solve_discrete_are(A1.T, C.T, np.block([[Q, Z], [Z, Z]]), R)
     H = S @ C.T @ np.linalg.inv(C @ S @ C.T + R)
     ref = A1 @ H
@@ -193,10 +185,11 @@ def test_ensemble_driving_noise_follows_the_wind(tmp_path):
 
 
 @pytest.mark.parametrize("override, field", [
-    ("model.driving_noise=fourier", "controller.driving_noise"),
-    ("model.horizon=0", "controller.horizon"),
-    ("model.horizon=2.5", "controller.horizon"),
-    ("model.ar1=1.0", "controller.ar1"),
+    ("model.driving_noise=fourier", "model.driving_noise"),
+    ("model.horizon=0", "model.horizon"),
+    ("model.horizon=2.5", "model.horizon"),
+    ("model.ar1=1.0", "model.ar1"),
+    ("controller.ar1=0.9", r"controller.ar1: unknown field \(it is model.ar1\)"),
 ])
 def test_bad_model_values_name_the_field(tmp_path, override, field):
     for name in ("kf", "etkf"):
@@ -210,12 +203,11 @@ def test_increment_axis_is_that_of_the_simulated_flow(tmp_path, direction):
     20-frame increments between neighbouring actuators along and across the wind is the model's (within 0.1;
     measured 0.03-0.07 above it, the simulator's sub-pixel smoothing),
     and far from the model with the axes swapped (along 0.42 vs across 0.68)."""
-    run = parse_config(_config(tmp_path, ["sim.steps=600", "atmosphere.speeds=[15.0]",
-                                          f"atmosphere.directions=[{direction}]", "atmosphere.fractions=[1.0]"],
-                               telescope=()))
-    system = build_system(run)
-    g = system.geometry
-    phase = torch.stack([system.wfs.actuator_phase(system.atmosphere.step()) for _ in range(600)]).double().numpy()
+    system, _ = _law(tmp_path, "none", "sim.steps=600", "atmosphere.speeds=[15.0]",
+                     f"atmosphere.directions=[{direction}]", "atmosphere.fractions=[1.0]", telescope=())
+    g = system.plant.geometry
+    wfs = system.plant.wfs
+    phase = torch.stack([wfs.actuator_phase(system.atmosphere.step()) for _ in range(600)]).double().numpy()
     inc = phase[20:] - phase[:-20]
     grid = g.actuator_index_grid
 
@@ -241,7 +233,7 @@ def test_static_atmosphere_needs_the_ar1_model(tmp_path):
 
 
 def test_bad_model_value_names_the_model_group(tmp_path):
-    with pytest.raises(ConfigError, match=r"^controller.horizon: .*\(default: model.horizon\)$"):
+    with pytest.raises(ConfigError, match=r"^model.horizon: must be in \[1, 100000\], got 0$"):
         _law(tmp_path, "kf", "model.horizon=0")
 
 

@@ -1,10 +1,22 @@
 """Integrator with a regularised least-squares reconstructor."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from ..config import number, reject_unknown
+from ..schema import bounded
 from .base import Controller
+
+
+@dataclass
+class IntegratorConfig:
+    """``controller=integrator``."""
+
+    name: str = "integrator"
+    gain: float = bounded(0.5, 0, 2, lo_open=True, hi_open=True, doc="loop gain g in u_k = u_{k-1} + g R y_k")
+    regularisation: float = bounded(1e-3, 0, 1, lo_open=True,
+                                    doc="Tikhonov weight alpha relative to the largest eigenvalue of M^T M")
 
 
 def regularised_reconstructor(m_int: torch.Tensor, alpha: float) -> torch.Tensor:
@@ -23,16 +35,14 @@ def regularised_reconstructor(m_int: torch.Tensor, alpha: float) -> torch.Tensor
 
 
 class Integrator(Controller):
-    """u_k = u_{k-1} + g R y_k (controller.gain g, controller.regularisation alpha)."""
+    """u_k = u_{k-1} + g R y_k (``gain`` g, ``regularisation`` alpha of :func:`regularised_reconstructor`)."""
 
     name = "integrator"
+    divergence_hint = "lower controller.gain (with the two-frame delay the integrator is stable below about 1)"
 
-    def __init__(self, system, cfg, **kwargs):
-        super().__init__(system, cfg, **kwargs)
-        reject_unknown(cfg, "controller", ["name", "gain", "regularisation"])
-        self.gain = number(cfg, "gain", "controller", lo=0, hi=2, lo_open=True, hi_open=True)
-        self.alpha = number(cfg, "regularisation", "controller", lo=0, lo_open=True)
-        self.rec = self.gain * regularised_reconstructor(system.interaction_matrix, self.alpha)
+    def __init__(self, plant, cfg: IntegratorConfig, **kwargs):
+        super().__init__(plant, cfg, **kwargs)
+        self.rec = cfg.gain * regularised_reconstructor(plant.interaction_matrix, cfg.regularisation)
         self.reset()
 
     def reset(self) -> None:
@@ -43,4 +53,4 @@ class Integrator(Controller):
         return self.u
 
     def summary(self) -> dict:
-        return {"gain": self.gain, "regularisation": self.alpha}
+        return {"gain": self.cfg.gain, "regularisation": self.cfg.regularisation}

@@ -1,18 +1,32 @@
-"""The stationary Kalman filter (KF): the optimal reference for the linear turbulence model of :mod:`.ar1`."""
+"""The stationary Kalman filter (KF): the optimal reference for the shared linear turbulence model."""
 from __future__ import annotations
 
-import json
 import time
+from dataclasses import dataclass
 
 import torch
 
-from ..config import choice, number, reject_unknown
+from ..cache import fingerprint
 from ..linalg import RiccatiError, kalman_gain, solve_filter_dare
-from ..system import cached
-from .ar1 import TurbulenceModel
-from .base import Controller, PseudoOpenLoop
+from ..schema import bounded, one_of
+from .base import Controller, KalmanTypeConfig, PseudoOpenLoop
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
+
+
+@dataclass
+class KFConfig(KalmanTypeConfig):
+    """``controller=kf``."""
+
+    name: str = "kf"
+    mode: str = one_of("stale", ("stale", "retune"),
+                       doc="non-stationary turbulence: stale keeps the first gain, retune re-solves the Riccati "
+                           "equation for the new model")
+    retune_tolerance: float = bounded(0.02, 0, 10, doc="retune: re-solve once r0^(-5/3) or the model's rate moved "
+                                                       "by more than this (relative)")
+    tol: float = bounded(1e-10, 0, 1, lo_open=True, hi_open=True,
+                         doc="relative convergence of the doubling Riccati solver")
+    max_iter: int = bounded(60, 1, 1000, doc="doubling iterations at most")
 
 
 def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, tol: float, max_iter: int):
@@ -25,15 +39,11 @@ def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, to
     n_act-sized equation replaces the 2 n_act one exactly. Returns (P, iterations).
     """
     if r_var <= 0.0:
-        raise RiccatiError("kf: the innovation covariance D P D^T + R is singular: wfs.noise_variance + "
-                           "controller.model_noise must be > 0")
+        raise RiccatiError("the innovation covariance D P D^T + R is singular: r_var must be > 0")
     n, p = D.shape[1], D.shape[0]
     eye = torch.eye(n, device=D.device, dtype=torch.float64)
     R = r_var * torch.eye(p, device=D.device, dtype=torch.float64)
-    try:
-        return solve_filter_dare(a * eye, D.double(), Q.double(), R, tol=tol, max_iter=max_iter)
-    except RiccatiError as err:
-        raise RiccatiError(f"kf Riccati solve (controller.tol={tol}, controller.max_iter={max_iter}): {err}") from None
+    return solve_filter_dare(a * eye, D.double(), Q.double(), R, tol=tol, max_iter=max_iter)
 
 
 def augmented_gain(P: torch.Tensor, a: float, D: torch.Tensor, r_var: float) -> torch.Tensor:
@@ -48,58 +58,53 @@ class KalmanFilter(Controller):
 
         x_{k+1|k} = A1 x_{k|k-1} + A1 H (y_pol_k - [0 D] x_{k|k-1}),   u_k = F phi_{k+1|k},
 
-    F = System.fit_matrix (``dm.fit``: the minimum-variance or the interpolating DM fit of the phase at the
-    actuators), shared with the ensemble laws. Per step only matrix-vector work.
-    The gain is cached on disk (``sim.cache_dir``) under a hash of everything it depends on.
-
-    Config: ``ar1`` (a), ``driving_noise`` and ``horizon`` (Q, see :class:`.ar1.TurbulenceModel`),
-    ``model_noise`` (variance added to R for aliasing/fitting model error, rad^2),
-    ``mode`` (``stale``: keep the initial gain when the turbulence changes; ``retune``: re-solve the Riccati
-    equation for the new r0 / wind, see :meth:`turbulence_changed`), ``retune_tolerance``, ``tol``, ``max_iter``
-    of the doubling solver.
+    (a, Q) from the run's shared :class:`aotorch.turbulence_model.TurbulenceModel`, R = (noise_variance +
+    ``model_noise``) I, F = Plant.fit_matrix (``dm.fit``), shared with the ensemble laws. Per step only
+    matrix-vector work. The gain is cached on disk under a fingerprint of the geometry, the model state, R and the
+    solver settings. ``mode=retune`` re-solves when the turbulence parameters change (:meth:`turbulence_changed`).
     """
 
     name = "kf"
+    needs_model = True
+    divergence_hint = "check wfs.noise_variance, controller.model_noise and the turbulence model (model=...)"
 
-    def __init__(self, system, cfg, *, seed=0, cache_dir=None):
-        super().__init__(system, cfg)
-        reject_unknown(cfg, "controller", ["name", "ar1", "driving_noise", "horizon", "model_noise", "mode",
-                                           "retune_tolerance", "tol", "max_iter"])
-        # the KF needs only Q, built on the CPU in float64 from the same samplers the ensembles draw from
-        self.model = TurbulenceModel(system, cfg, "cpu", torch.float64, "fft")
-        self.model_noise = number(cfg, "model_noise", "controller", lo=0)
-        self.mode = choice(cfg, "mode", "controller", ("stale", "retune"))
-        self.retune_tolerance = number(cfg, "retune_tolerance", "controller", lo=0)
-        self.tol = number(cfg, "tol", "controller", lo=0, lo_open=True)
-        self.max_iter = number(cfg, "max_iter", "controller", int, lo=1)
-        self.cache_dir = cache_dir
-        self.D = system.fried.dense()
-        self.fit = system.fit_matrix
-        self.r_var = system.noise_variance + self.model_noise
+    def __init__(self, plant, cfg: KFConfig, *, model, seed=0):
+        super().__init__(plant, cfg)
+        self.model = model
+        self.D = plant.fried.dense()
+        self.r_var = plant.noise_variance + cfg.model_noise
         self.retunes, self.retune_s = 0, 0.0
         self._set_gain()
         self.riccati_s0, self.cache_hit0 = self.riccati_s, self.cache_hit
-        self.pol = PseudoOpenLoop(system)
+        self.pol = PseudoOpenLoop(plant)
         self.reset()
+
+    def cache_key(self) -> str:
+        """Fingerprint of everything P depends on: the geometry, the model in force, R and the solver settings."""
+        cfg = self.cfg
+        return fingerprint("kf", CACHE_VERSION, self.plant.geometry, self.model.state(), self.r_var, cfg.tol,
+                           cfg.max_iter)
 
     def _solve(self) -> tuple[torch.Tensor, float, int, bool]:
         """P for the model in force, from the cache when possible. Returns (P, solve_s, iterations, hit)."""
-        g, model = self.system.geometry, self.model
-        key = json.dumps({"v": CACHE_VERSION, "D": g.diameter, "ns": g.n_subaps, "thr": g.threshold,
-                          "model": model.key(), "r": self.r_var, "tol": self.tol}, sort_keys=True)
+        cfg, model = self.cfg, self.model
 
         def compute() -> dict:
             t0 = time.perf_counter()
-            P, iterations = reduced_riccati(model.a, self.D.to("cpu", torch.float64), model.driving_covariance(),
-                                            self.r_var, self.tol, self.max_iter)
+            try:
+                P, iterations = reduced_riccati(model.a, self.D.to("cpu", torch.float64), model.driving_covariance(),
+                                                self.r_var, cfg.tol, cfg.max_iter)
+            except RiccatiError as err:
+                raise RiccatiError(f"kf Riccati solve (controller.tol={cfg.tol}, controller.max_iter="
+                                   f"{cfg.max_iter}): {err}") from None
             return {"P": P, "riccati_s": time.perf_counter() - t0, "iterations": iterations}
 
-        blob, hit = cached(self.cache_dir, "kf", key, compute)
+        blob, hit = self.plant.cache.get("kf", self.cache_key(), compute)
         return blob["P"], blob["riccati_s"], blob["iterations"], hit
 
     def _set_gain(self) -> None:
         P, self.riccati_s, self.riccati_iterations, self.cache_hit = self._solve()
-        dev, dt = self.system.device, self.system.dtype
+        dev, dt = self.plant.device, self.plant.dtype
         a = self.a = self.model.a
         self.P = P.to(dev, dt)
         H = augmented_gain(P, a, self.D.to("cpu", torch.float64), self.r_var)
@@ -111,9 +116,9 @@ class KalmanFilter(Controller):
         """Zero state; a retuned filter goes back to the gain of the configured turbulence (from the cache)."""
         if self.model.reset():
             self._set_gain()
-        self.x = torch.zeros(2 * self.n_act, device=self.system.device, dtype=self.system.dtype)
+        self.x = torch.zeros(2 * self.n_act, device=self.plant.device, dtype=self.plant.dtype)
         self.pol.reset()
-        self.innovation_rms = torch.zeros((), device=self.system.device, dtype=self.system.dtype)
+        self.innovation_rms = torch.zeros((), device=self.plant.device, dtype=self.plant.dtype)
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act
@@ -122,7 +127,7 @@ class KalmanFilter(Controller):
         self.innovation_rms = innovation.square().mean().sqrt()
         x_pred = torch.cat([self.a * self.x[:n], self.x[:n]]) + self.A1H @ innovation
         self.x = x_pred
-        u = self.fit @ x_pred[:n]
+        u = self.plant.fit_matrix @ x_pred[:n]
         self.pol.push(u)
         return u
 
@@ -131,9 +136,9 @@ class KalmanFilter(Controller):
 
     def turbulence_changed(self, params) -> None:
         """``retune``: re-solve when r0^(-5/3) or the model's decorrelation rate moved by more than
-        ``retune_tolerance`` (relative) since the last solve (:meth:`.ar1.TurbulenceModel.moved`), so a ramp costs
-        a few solves, not one per frame."""
-        if self.mode != "retune" or not self.model.moved(params, self.retune_tolerance):
+        ``retune_tolerance`` (relative) since the last solve (:meth:`TurbulenceModel.moved`), so a ramp costs a
+        few solves, not one per frame."""
+        if self.cfg.mode != "retune" or not self.model.moved(params, self.cfg.retune_tolerance):
             return
         t0 = time.perf_counter()
         self.model.update(params)
@@ -147,6 +152,6 @@ class KalmanFilter(Controller):
     def summary(self) -> dict:
         out = self.model.summary()
         out.update({"riccati_s": self.riccati_s0, "riccati_cache_hit": self.cache_hit0,
-                    "riccati_iterations": self.riccati_iterations, "model_noise": self.model_noise,
-                    "kf_mode": self.mode, "retunes": self.retunes, "retune_s": self.retune_s})
+                    "riccati_iterations": self.riccati_iterations, "model_noise": self.cfg.model_noise,
+                    "kf_mode": self.cfg.mode, "retunes": self.retunes, "retune_s": self.retune_s})
         return out

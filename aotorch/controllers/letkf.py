@@ -1,13 +1,44 @@
 """The local ETKF (LETKF): every domain's analysis in one batched eigendecomposition, plus piston removal."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 import torch
 
-from ..config import choice, number, require
 from ..geometry import decompose
 from ..linalg import etkf_analysis
-from .etkf import ETKF
+from ..schema import bounded, described, one_of
+from .etkf import ETKF, EnsembleConfig
+
+
+@dataclass
+class LETKFConfig(EnsembleConfig):
+    """``controller=letkf``: the ETKF's fields plus the domain decomposition (defaults: the telescope's preset)."""
+
+    name: str = "letkf"
+    domains_per_side: int = bounded("${telescope.domains_per_side}", 1, 1000,
+                                    doc="estimation domains per side of the actuator grid")
+    margin: int = bounded("${telescope.domain_margin}", 0, 1000,
+                          doc="observation region: subapertures around the domain")
+    min_actuators: int = bounded("${telescope.domain_min_actuators}", 1, 1_000_000,
+                                 doc="smaller domains merge into a neighbour")
+    piston: str = one_of("remove", ("none", "remove"), doc="differential pistons between domains")
+    piston_in_loop: bool = described(True, doc="true: correct the analysed ensemble; false: only the command")
+    partitions: int = bounded(1, 1, 2, doc="2: add a partition shifted by half a domain, average the analyses")
+    taper: Optional[float] = bounded(None, 0, None, lo_open=True,
+                                     doc="Gaussian localisation of r_inv in subapertures (null: none)")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        out = super().check(run)
+        ns = run.telescope.n_subaps
+        if self.domains_per_side > ns + 1:
+            out.append(("controller.domains_per_side", f"must be <= {ns + 1} (actuators per side of "
+                                                       f"telescope.n_subaps = {ns}), got {self.domains_per_side}"))
+        if self.margin > ns:
+            out.append(("controller.margin", f"must be <= telescope.n_subaps = {ns}, got {self.margin}"))
+        return out
 
 
 class LETKF(ETKF):
@@ -38,26 +69,18 @@ class LETKF(ETKF):
     other; the piston fit then uses both partitions' domain indicators, E = [E_1, E_2].
 
     Optional ``taper`` (subapertures): r_inv_l *= exp(-dist^2 / (2 taper^2)), dist the Chebyshev distance from
-    the bounding box of the subapertures touching the domain to the subaperture centre (observation localisation, Hunt et al. 2007 sec. 2.3).
+    the bounding box of the subapertures touching the domain to the subaperture centre (observation localisation,
+    Hunt et al. 2007 sec. 2.3).
     """
 
     name = "letkf"
-    extra_fields = ["domains_per_side", "margin", "min_actuators", "piston", "piston_in_loop", "taper", "partitions"]
 
-    def __init__(self, system, cfg, *, seed=0, cache_dir=None):
-        super().__init__(system, cfg, seed=seed, cache_dir=cache_dir)
-        g = system.geometry
-        dev, dt = system.device, system.dtype
-        per_side = number(cfg, "domains_per_side", "controller", int, lo=1, hi=g.n_subaps + 1)
-        margin = number(cfg, "margin", "controller", int, lo=0, hi=g.n_subaps)
-        min_act = number(cfg, "min_actuators", "controller", int, lo=1)
-        self.piston = choice(cfg, "piston", "controller", ("none", "remove"))
-        require(isinstance(cfg.get("piston_in_loop"), bool), "controller.piston_in_loop", "must be true or false")
-        self.piston_in_loop = cfg["piston_in_loop"]
-        taper = cfg.get("taper")
-        self.taper = None if taper is None else number(cfg, "taper", "controller", lo=0, lo_open=True)
-        partitions = number(cfg, "partitions", "controller", int, lo=1, hi=2)
-        self.decs = [decompose(g, per_side, margin, min_act, shifted=bool(j)) for j in range(partitions)]
+    def __init__(self, plant, cfg: LETKFConfig, *, model, seed=0):
+        super().__init__(plant, cfg, model=model, seed=seed)
+        g = plant.geometry
+        dev, dt = plant.device, plant.dtype
+        self.decs = [decompose(g, cfg.domains_per_side, cfg.margin, cfg.min_actuators, shifted=bool(j))
+                     for j in range(cfg.partitions)]
         self.dec = self.decs[0]
         self.n_domains = sum(d.n_domains for d in self.decs)
         self.n_max, self.p_max = max(d.n_max for d in self.decs), max(d.p_max for d in self.decs)
@@ -72,16 +95,18 @@ class LETKF(ETKF):
         E = torch.zeros(n, self.n_domains, device=dev, dtype=dt)
         labels = np.concatenate([d.domain_of_actuator + sum(e.n_domains for e in self.decs[:j])
                                  for j, d in enumerate(self.decs)])
-        E[torch.arange(n, device=dev).repeat(partitions), torch.as_tensor(labels, device=dev)] = 1.0
+        E[torch.arange(n, device=dev).repeat(cfg.partitions), torch.as_tensor(labels, device=dev)] = 1.0
         self.E = E
-        G = system.fried.apply(E)                                # [p, B]: non-zero on boundary subapertures only
+        G = plant.fried.apply(E)                                 # [p, B]: non-zero on boundary subapertures only
         # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0. Computed in
         # float64: in float32 the null singular value (~1e-7) would pass the cut and invert into a huge piston.
         self.piston_solve = torch.linalg.pinv(G.double(), rtol=1e-10).to(dt)     # [B, p]
 
-    def reset(self) -> None:
-        super().reset()
-        self.offsets = self.zeros_command()      # post-processing piston offsets of the last analysis
+    def initial_offset(self):
+        """Post-processing (``piston_in_loop=false``) starts from zero offsets; otherwise none."""
+        if self.cfg.piston == "remove" and not self.cfg.piston_in_loop:
+            return self.zeros_command()
+        return None
 
     @staticmethod
     def _scatter_plan(idx: torch.Tensor, rows: int):
@@ -92,49 +117,45 @@ class LETKF(ETKF):
     def _taper(self, dev, dt) -> torch.Tensor:
         """[B, p_max] localisation weights (ones without a taper)."""
         ones = torch.ones(self.obs_idx.shape, device=dev, dtype=dt)
-        if self.taper is None:
+        if self.cfg.taper is None:
             return ones
-        g = self.system.geometry
+        g = self.plant.geometry
         rc = torch.as_tensor(g.subap_rc, device=dev, dtype=dt) + 0.5      # subap centres on the actuator grid
         rc = torch.cat([rc, rc, rc.new_zeros(1, 2)])[self.obs_idx]         # [B, p_max, 2]
         box = torch.as_tensor(np.concatenate([d.boxes for d in self.decs]), device=dev, dtype=dt)   # [B, 2, 2]
         # the box of the subapertures touching the domain: actuator box grown by half a subaperture
         centre, half = box.mean(dim=1)[:, None, :], (0.5 * (box[:, 1] - box[:, 0]) + 0.5)[:, None, :]
         dist = ((rc - centre).abs() - half).clamp(min=0).amax(dim=-1)    # Chebyshev distance beyond that box
-        return torch.exp(-0.5 * (dist / self.taper) ** 2)
+        return torch.exp(-0.5 * (dist / self.cfg.taper) ** 2)
 
-    def update(self, rows: torch.Tensor, HX: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Local transforms of ``rows`` [r, m] (r = 2 n_act for x, n_act for phi_{k-1}), one batched analysis."""
+    def transform(self, rows, HX, y, a):
+        """Local transforms of ``rows`` [r, m] (r = 2 n_act for x, n_act for phi_{k-1}), one batched analysis,
+        then the piston correction; returns (rows [r, m], the command-only offset or None)."""
         m = rows.shape[1]
         idx, dst, src = self._layout[rows.shape[0]]
         Xl = torch.cat([rows, rows.new_zeros(1, m)])[idx]                      # [B, r_max, m]
         HXl = torch.cat([HX, HX.new_zeros(1, m)])[self.obs_idx]                # [B, p_max, m]
         yl = torch.cat([y, y.new_zeros(1)])[self.obs_idx]                      # [B, p_max]
-        Xa_l = etkf_analysis(Xl, HXl, yl, self.r_inv_local, self.inflation, validate=False)
+        Xa_l = etkf_analysis(Xl, HXl, yl, self.r_inv_local, self.cfg.inflation, validate=False)
         # each row lies in one domain per partition: the partitions' analyses are averaged
         out = torch.zeros_like(rows).index_add_(0, dst, Xa_l.reshape(-1, m)[src])
         if len(self.decs) > 1:
             out = out / len(self.decs)
-        if self.piston == "remove":
-            n = self.n_act
-            c = self.piston_solve @ (y - self.system.fried.apply(out[-n:].mean(dim=1)))
-            shift = self.E @ c
-            blocks = rows.shape[0] // n
-            if self.piston_in_loop:
-                out = out + shift.repeat(blocks)[:, None]
-            else:
-                # post-processing: phi_k^a carries the same offset as phi_{k-1}^a (times a in the localised form)
-                self.offsets = shift * (self.a_forecast if blocks == 1 else 1.0)
-        return out
-
-    def prediction(self) -> torch.Tensor:
-        mean = self.X[: self.n_act].mean(dim=1)
-        if self.piston == "remove" and not self.piston_in_loop:
-            mean = mean + self.a_forecast * self.offsets
-        return mean
+        if self.cfg.piston != "remove":
+            return out, None
+        n = self.n_act
+        c = self.piston_solve @ (y - self.plant.fried.apply(out[-n:].mean(dim=1)))
+        shift = self.E @ c
+        blocks = rows.shape[0] // n
+        if self.cfg.piston_in_loop:
+            return out + shift.repeat(blocks)[:, None], None
+        # post-processing: phi_k^a carries the same offset as phi_{k-1}^a (times a in the localised form)
+        return out, shift * (a if blocks == 1 else 1.0)
 
     def summary(self) -> dict:
         out = super().summary()
-        out.update({"n_domains": self.n_domains, "n_max": self.n_max, "p_max": self.p_max, "partitions": len(self.decs),
-                    "piston": self.piston, "piston_in_loop": self.piston_in_loop, "taper": self.taper})
+        cfg = self.cfg
+        out.update({"n_domains": self.n_domains, "n_max": self.n_max, "p_max": self.p_max,
+                    "partitions": len(self.decs), "piston": cfg.piston, "piston_in_loop": cfg.piston_in_loop,
+                    "taper": cfg.taper})
         return out

@@ -1,10 +1,18 @@
 """Open loop: the DM stays flat."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from ..config import reject_unknown
 from .base import Controller
+
+
+@dataclass
+class OpenLoopConfig:
+    """``controller=none``: no fields."""
+
+    name: str = "none"
 
 
 class OpenLoop(Controller):
@@ -12,9 +20,8 @@ class OpenLoop(Controller):
 
     name = "none"
 
-    def __init__(self, system, cfg, **kwargs):
-        super().__init__(system, cfg, **kwargs)
-        reject_unknown(cfg, "controller", ["name"])
+    def __init__(self, plant, cfg: OpenLoopConfig, **kwargs):
+        super().__init__(plant, cfg, **kwargs)
         self._u = self.zeros_command()
 
     def step(self, y: torch.Tensor) -> torch.Tensor:

@@ -6,4 +6,4 @@ transmission_threshold: 0.5   # minimum illuminated fraction of a valid subapert
 domains_per_side: 5      # LETKF partition (paper: 16 m 5x5 -> 25 domains, 40 m 9x9 -> 69 domains)
 domain_margin: 2         # LETKF observation margin in subapertures
 domain_min_actuators: 1  # LETKF: smaller edge domains merge into a neighbour
-dm_fit: minimum_variance   # DM fit of the estimated phase (minimum_variance costs 2 n_pupil n_act^2 flop once, cached)
+dm_fit: minimum_variance   # preset of dm.fit
