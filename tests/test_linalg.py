@@ -5,10 +5,15 @@ import pytest
 import scipy.linalg
 import torch
 
+import aotorch.linalg
 from aotorch.linalg import (
+    SOLVERS,
     RiccatiError,
+    analysis_flops,
+    batched_eigh,
     etkf_analysis,
     etkf_weights,
+    inverse_sqrt,
     kalman_gain,
     solve_filter_dare,
 )
@@ -56,16 +61,26 @@ def _ensemble_moments(Xa):
     return mean, Ap @ np.swapaxes(Ap, -1, -2) / (m - 1)
 
 
+def _precision(HXf, r_inv, rho):
+    """Oracle A = (m-1) I / rho + Y'^T R^-1 Y' over the rows r_inv > 0, [..., m, m] float64."""
+    HXf, r_inv = (np.asarray(a, dtype=np.float64) for a in (HXf, r_inv))
+    m = HXf.shape[-1]
+    Yp = np.where((r_inv > 0)[..., None], HXf - HXf.mean(axis=-1, keepdims=True), 0.0)
+    rho = np.asarray(rho, dtype=np.float64)[..., None, None]
+    return (m - 1) / rho * np.eye(m) + np.swapaxes(Yp, -1, -2) @ (r_inv[..., None] * Yp)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
 @pytest.mark.parametrize("n,m,p", [(12, 5, 8), (4, 9, 6)])  # m-1 < n, m-1 > n
 @pytest.mark.parametrize("rho", [1.0, 1.3])
 @pytest.mark.parametrize("zero_frac", [0.0, 0.3])
-def test_etkf_equals_kalman_update_float64(batch, n, m, p, rho, zero_frac):
+def test_etkf_equals_kalman_update_float64(solver, batch, n, m, p, rho, zero_frac):
     rng = np.random.default_rng(hash((batch, n, m, p, rho, zero_frac)) % 2**32)
     Xf, H, y, r_inv = _linear_problem(rng, batch, n, m, p, torch.float64, zero_frac)
     # At least one observed row in each entry keeps the truth well defined.
     r_inv[..., 0] = 1.0
-    Xa = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=rho)
+    Xa = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=rho, solver=solver)
     assert Xa.shape == Xf.shape and Xa.dtype == torch.float64
     mean, cov = _ensemble_moments(Xa)
     mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, rho)
@@ -73,11 +88,12 @@ def test_etkf_equals_kalman_update_float64(batch, n, m, p, rho, zero_frac):
     assert _rel(cov, cov_t) < 1e-10
 
 
-def test_etkf_float32_well_conditioned():
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_etkf_float32_well_conditioned(solver):
     rng = np.random.default_rng(1)
     Xf, H, y, r_inv = _linear_problem(rng, (3,), 10, 16, 7, torch.float32, zero_frac=0.2)
     r_inv[..., 0] = 1.0
-    Xa = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=1.3)
+    Xa = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=1.3, solver=solver)
     assert Xa.dtype == torch.float32
     mean, cov = _ensemble_moments(Xa)
     mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, 1.3)
@@ -85,11 +101,12 @@ def test_etkf_float32_well_conditioned():
     assert _rel(cov, cov_t) < 1e-4
 
 
-def test_etkf_inflation_tensor_per_batch_entry():
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_etkf_inflation_tensor_per_batch_entry(solver):
     rng = np.random.default_rng(2)
     Xf, H, y, r_inv = _linear_problem(rng, (3,), 6, 5, 4, torch.float64)
     rho = torch.tensor([1.0, 1.3, 2.0], dtype=torch.float64)
-    mean, cov = _ensemble_moments(etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=rho))
+    mean, cov = _ensemble_moments(etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=rho, solver=solver))
     mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, rho.numpy())
     assert _rel(mean, mean_t) < 1e-10
     assert _rel(cov, cov_t) < 1e-10
@@ -103,40 +120,59 @@ def test_etkf_r_inv_shared_across_batch():
     torch.testing.assert_close(Xa, etkf_analysis(Xf, H @ Xf, y, shared.expand(2, 3, 4)))
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("pad_value", [7.5, float("nan"), float("inf")])
-def test_etkf_padding_invariance(pad_value):
+def test_etkf_padding_invariance(solver, pad_value):
     rng = np.random.default_rng(4)
     n, m, p, n_pad, p_pad = 6, 8, 5, 3, 4
     Xf, H, y, r_inv = _linear_problem(rng, (2,), n, m, p, torch.float64, zero_frac=0.2)
     HXf = H @ Xf
-    Xa = etkf_analysis(Xf, HXf, y, r_inv, inflation=1.1)
+    Xa = etkf_analysis(Xf, HXf, y, r_inv, inflation=1.1, solver=solver)
 
     Xf_pad = torch.cat((Xf, torch.zeros(2, n_pad, m, dtype=Xf.dtype)), dim=-2)
     HXf_pad = torch.cat((HXf, torch.full((2, p_pad, m), pad_value, dtype=Xf.dtype)), dim=-2)
     HXf_pad[..., p:, 0] = -3.0  # non-constant padded rows
     y_pad = torch.cat((y, torch.full((2, p_pad), pad_value, dtype=Xf.dtype)), dim=-1)
     r_pad = torch.cat((r_inv, torch.zeros(2, p_pad, dtype=Xf.dtype)), dim=-1)
-    Xa_pad = etkf_analysis(Xf_pad, HXf_pad, y_pad, r_pad, inflation=1.1)
+    Xa_pad = etkf_analysis(Xf_pad, HXf_pad, y_pad, r_pad, inflation=1.1, solver=solver)
 
     torch.testing.assert_close(Xa_pad[..., :n, :], Xa, rtol=1e-12, atol=1e-12)
     assert torch.equal(Xa_pad[..., n:, :], torch.zeros_like(Xa_pad[..., n:, :]))
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("rho", [1.0, 1.3])
-def test_etkf_mean_preserved_and_ones_eigenvector(rho):
+def test_etkf_mean_preserved_and_square_root(solver, rho):
     rng = np.random.default_rng(5)
     Xf, H, y, r_inv = _linear_problem(rng, (4,), 9, 6, 12, torch.float64)
     HXf = H @ Xf
-    w, W = etkf_weights(HXf, y, r_inv, inflation=rho)
+    w, W = etkf_weights(HXf, y, r_inv, inflation=rho, solver=solver)
     assert w.shape == (4, 6) and W.shape == (4, 6, 6)
-    torch.testing.assert_close(W, W.mT, rtol=0, atol=1e-14)
+    if solver != "cholesky":  # eigh and a cold Newton-Schulz give the symmetric root
+        torch.testing.assert_close(W, W.mT, rtol=0, atol=1e-13)
     xm = Xf.mean(-1)
-    Xa = etkf_analysis(Xf, HXf, y, r_inv, inflation=rho)
+    Xa = etkf_analysis(Xf, HXf, y, r_inv, inflation=rho, solver=solver)
     expected_mean = xm + ((Xf - xm[..., None]) @ w[..., None])[..., 0]
     torch.testing.assert_close(Xa.mean(-1), expected_mean, rtol=1e-13, atol=1e-13)
-    # W = [(m-1) P~a]^(1/2) and P~a 1 = (rho/(m-1)) 1, hence W 1 = sqrt(rho) 1.
+    # P~a 1 = (rho/(m-1)) 1 and every solver's W maps 1 to sqrt(rho) 1.
     ones = torch.ones(4, 6, 1, dtype=torch.float64)
     torch.testing.assert_close(W @ ones, np.sqrt(rho) * ones, rtol=1e-13, atol=1e-13)
+    # W W^T = (m-1) P~a and w = P~a C (y - ym), against the oracle A = P~a^-1.
+    P = np.linalg.inv(_precision(HXf, r_inv, rho))
+    np.testing.assert_allclose((W @ W.mT).numpy(), 5 * P, rtol=1e-12, atol=1e-13)
+    Yp = (HXf - HXf.mean(-1, keepdim=True)).numpy()
+    d = (y - HXf.mean(-1)).numpy()
+    w_t = P @ (np.swapaxes(Yp, -1, -2) @ (r_inv.numpy() * d)[..., None])
+    np.testing.assert_allclose(w.numpy(), w_t[..., 0], rtol=1e-12, atol=1e-13)
+
+
+def test_etkf_cholesky_without_information_is_identity():
+    # A = k I / rho: v = u, the rotation is I and W = sqrt(rho) I (a reflection would negate X').
+    HXf = torch.randn(2, 3, 7, dtype=torch.float64)
+    _, W = etkf_weights(HXf, torch.randn(2, 3, dtype=torch.float64), torch.zeros(2, 3, dtype=torch.float64),
+                        inflation=1.2, solver="cholesky")
+    torch.testing.assert_close(W, np.sqrt(1.2) * torch.eye(7, dtype=torch.float64).expand(2, 7, 7),
+                               rtol=0, atol=1e-14)
 
 
 def test_etkf_weights_match_analysis():
@@ -170,12 +206,175 @@ def _good_inputs():
         ("inflation", dict(inflation=0.9)),
         ("inflation", dict(inflation=torch.tensor([1.0, 0.5], dtype=torch.float64))),
         ("inflation", dict(inflation=torch.ones(3, dtype=torch.float64))),
+        ("workers", dict(workers=0)),
+        ("max_iter", dict(solver="newton_schulz", max_iter=-1)),
+        ("tol", dict(solver="newton_schulz", tol=0.0)),
+        ("warm_start", dict(solver="newton_schulz", warm_start=torch.eye(3, dtype=torch.float64))),
+        ("warm_start", dict(solver="newton_schulz", warm_start=torch.eye(4, dtype=torch.float32))),
+        ("warm_start", dict(solver="newton_schulz", warm_start=torch.eye(4, dtype=torch.float64).expand(3, 4, 4))),
     ],
 )
 def test_etkf_bad_inputs(name, change):
     kwargs = _good_inputs() | change
     with pytest.raises(ValueError, match=name):
         etkf_analysis(**kwargs)
+
+
+def test_etkf_bad_solver_names_the_choices():
+    with pytest.raises(ValueError, match=r"solver.*'eigh', 'cholesky', 'newton_schulz'.*'svd'"):
+        etkf_analysis(**_good_inputs(), solver="svd")
+    with pytest.raises(ValueError, match=r"solver.*'eigh', 'cholesky', 'newton_schulz'"):
+        analysis_flops(1, 2, 3, 4, solver="qr")
+
+
+# ------------------------------------------------------------- Newton-Schulz
+
+
+def _spd_problem(seed, batch=(4,), n=7, m=8, p=12):
+    """Linear ETKF problem and its precision matrix A (rho = 1, float64); H is scaled for kappa(A) ~ 10-100."""
+    rng = np.random.default_rng(seed)
+    Xf, H, y, r_inv = _linear_problem(rng, batch, n, m, p, torch.float64)
+    H = 3 * H
+    return Xf, H, y, r_inv, torch.tensor(_precision(H @ Xf, r_inv, 1.0))
+
+
+def test_inverse_sqrt_cold_start_is_symmetric_root():
+    *_, A = _spd_problem(20)
+    d, V = torch.linalg.eigh(A)
+    assert (d[:, -1] / d[:, 0]).max() > 10
+    S, iterations, converged = inverse_sqrt(A)
+    assert converged.all() and (iterations >= 6).all() and (iterations <= 30).all()
+    torch.testing.assert_close(S, (V * d.rsqrt()[..., None, :]) @ V.mT, rtol=1e-12, atol=1e-13)
+    eye = torch.eye(8, dtype=torch.float64)
+    torch.testing.assert_close(S.mT @ A @ S, eye.expand_as(A), rtol=0, atol=1e-12)
+
+
+def test_inverse_sqrt_warm_start_from_perturbed_matrix():
+    Xf_prev, H, y, r_inv, _ = _spd_problem(21)
+    _, W_prev = etkf_weights(H @ Xf_prev, y, r_inv)
+    Xf = Xf_prev + 1e-4 * torch.randn(Xf_prev.shape, generator=torch.Generator().manual_seed(0), dtype=Xf_prev.dtype)
+    A = torch.tensor(_precision(H @ Xf, r_inv, 1.0))
+    _, cold, _ = inverse_sqrt(A)
+    S, warm, converged = inverse_sqrt(A, W_prev / np.sqrt(7))
+    assert converged.all() and (warm <= 3).all() and (cold >= 6).all()
+    torch.testing.assert_close(S.mT @ A @ S, torch.eye(8, dtype=torch.float64).expand_as(A), rtol=0, atol=1e-12)
+    # the analysis is exact with the warm-started (non-symmetric) root
+    Xa, W = etkf_analysis(Xf, H @ Xf, y, r_inv, solver="newton_schulz", warm_start=W_prev, return_transform=True)
+    assert (W - W.mT).abs().max() > 1e-8
+    mean, cov = _ensemble_moments(Xa)
+    mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, 1.0)
+    assert _rel(mean, mean_t) < 1e-10 and _rel(cov, cov_t) < 1e-10
+
+
+def test_newton_schulz_garbage_warm_start_falls_back_to_eigh():
+    Xf, H, y, r_inv, _ = _spd_problem(22)
+    HXf = H @ Xf
+    A = torch.tensor(_precision(HXf, r_inv, 1.3))
+    _, W_eigh = etkf_weights(HXf, y, r_inv, inflation=1.3)
+    _, W_prev = etkf_weights(HXf + 0.05 * torch.randn_like(HXf), y, r_inv, inflation=1.3)
+    warm = W_prev.clone()
+    warm[1] = 0.0                      # singular
+    warm[3, 2, 5] = float("nan")       # non-finite
+    _, _, converged = inverse_sqrt(A, warm / np.sqrt(7))
+    assert converged.tolist() == [True, False, True, False]
+    Xa, W = etkf_analysis(Xf, HXf, y, r_inv, inflation=1.3, solver="newton_schulz", warm_start=warm,
+                          return_transform=True)
+    assert torch.isfinite(W).all()
+    # the fallback entries are eigh's symmetric root, the warm-started ones another (valid) root
+    torch.testing.assert_close(W[[1, 3]], W_eigh[[1, 3]], rtol=1e-12, atol=1e-12)
+    assert ((W[[0, 2]] - W_eigh[[0, 2]]).abs().amax(dim=(-2, -1)) > 1e-6).all()
+    mean, cov = _ensemble_moments(Xa)
+    mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, 1.3)
+    assert _rel(mean, mean_t) < 1e-10 and _rel(cov, cov_t) < 1e-10
+
+
+def test_newton_schulz_any_warm_start_preserves_the_mean():
+    # A warm start that does not map 1 to a multiple of 1 (members permuted, another ensemble):
+    # the projection of the warm start keeps W 1 = sqrt(rho) 1.
+    Xf, H, y, r_inv, _ = _spd_problem(23)
+    HXf = H @ Xf
+    warm = torch.eye(8, dtype=torch.float64) + 0.3 * torch.randn(4, 8, 8, generator=torch.Generator().manual_seed(1),
+                                                                 dtype=torch.float64)
+    w, W = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz", warm_start=warm)
+    ones = torch.ones(4, 8, 1, dtype=torch.float64)
+    torch.testing.assert_close(W @ ones, np.sqrt(1.3) * ones, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose((W @ W.mT).numpy(), 7 * np.linalg.inv(_precision(HXf, r_inv, 1.3)), rtol=1e-11, atol=1e-12)
+
+
+def test_newton_schulz_warm_started_frames_stay_exact():
+    # A short filter: each frame's W warm-starts the next, against the exact Kalman update per frame.
+    rng = np.random.default_rng(24)
+    n, m, p = 6, 10, 8
+    H = torch.tensor(rng.standard_normal((p, n)), dtype=torch.float64)
+    X = torch.tensor(rng.standard_normal((3, n, m)), dtype=torch.float64)
+    r_inv = torch.full((3, p), 2.0, dtype=torch.float64)
+    W = None
+    for _ in range(4):
+        y = torch.tensor(rng.standard_normal((3, p)), dtype=torch.float64)
+        Xf = 0.9 * X + 0.3 * torch.tensor(rng.standard_normal((3, n, m)), dtype=torch.float64)
+        X, W = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=1.1, solver="newton_schulz", warm_start=W,
+                             return_transform=True)
+        mean, cov = _ensemble_moments(X)
+        mean_t, cov_t = _kalman_truth(Xf, H.expand(3, p, n), y, r_inv, 1.1)
+        assert _rel(mean, mean_t) < 1e-10 and _rel(cov, cov_t) < 1e-10
+
+
+def test_return_transform_is_the_weights_transform():
+    rng = np.random.default_rng(25)
+    Xf, H, y, r_inv = _linear_problem(rng, (2,), 5, 6, 4, torch.float64)
+    for solver in SOLVERS:
+        Xa, W = etkf_analysis(Xf, H @ Xf, y, r_inv, solver=solver, return_transform=True)
+        assert torch.equal(Xa, etkf_analysis(Xf, H @ Xf, y, r_inv, solver=solver))
+        assert torch.equal(W, etkf_weights(H @ Xf, y, r_inv, solver=solver)[1])
+
+
+# ------------------------------------------------------------- threaded eigh
+
+
+def test_threaded_eigh_equals_single_call(monkeypatch):
+    A = torch.randn(7, 30, 30, dtype=torch.float32)
+    A = A @ A.mT + torch.eye(30)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one LAPACK thread, as in the workers: then the results are bitwise equal
+    try:
+        d0, V0 = torch.linalg.eigh(A)
+        for workers in (1, 2, 3, 8):
+            d, V = batched_eigh(A, workers)
+            assert torch.equal(d, d0) and torch.equal(V, V0)
+        d, V = batched_eigh(A.reshape(7, 1, 30, 30), 2)
+        assert d.shape == (7, 1, 30) and torch.equal(V[:, 0], V0)
+        rng = np.random.default_rng(26)
+        Xf, H, y, r_inv = _linear_problem(rng, (5,), 6, 12, 9, torch.float32)
+        w0, W0 = etkf_weights(H @ Xf, y, r_inv)
+        w, W = etkf_weights(H @ Xf, y, r_inv, workers=2)
+        assert torch.equal(w, w0) and torch.equal(W, W0)
+
+        seen = []
+        eigh = torch.linalg.eigh
+
+        def spy(a):
+            seen.append(torch.get_num_threads())
+            return eigh(a)
+
+        monkeypatch.setattr(torch.linalg, "eigh", spy)
+        torch.set_num_threads(2)  # restored after the section (the workers compute on one thread)
+        batched_eigh(A, 2)
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+
+
+# ------------------------------------------------------------- cost model
+
+
+def test_analysis_flops():
+    B, n, p, m = 3, 10, 20, 8
+    common = 2 * p * m * m + 2 * p * m + 2 * n * m * m
+    assert analysis_flops(B, n, p, m) == B * (common + 11 * m**3 + 4 * m * m)
+    assert analysis_flops(B, n, p, m, "cholesky") == pytest.approx(B * (common + 4 / 3 * m**3 + 2 * m * m))
+    cold = [analysis_flops(B, n, p, m, "newton_schulz", iterations=j) for j in (0, 1, 2)]
+    assert cold[1] - cold[0] == cold[2] - cold[1] == B * 6 * m**3
+    assert analysis_flops(B, n, p, m, "newton_schulz", 2, warm_start=True) - cold[2] == B * 6 * m**3
 
 
 # --------------------------------------------------------------------------- DARE
