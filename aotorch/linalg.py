@@ -98,21 +98,30 @@ def inverse_sqrt(
     warm_start: torch.Tensor | None = None,
     tol: float | None = None,
     max_iter: int = 30,
+    lower: float | torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """An inverse square root S of SPD matrices (S^T A S = I) by GEMMs only.
 
-    With X0 the warm start (the identity without one), the coupled Newton-Schulz iteration
-    (Higham 1997) runs on the whitened, scaled matrix M:
+    With X0 the warm start (the identity without one), the scaled coupled Newton-Schulz
+    iteration (Higham 1997) runs on the whitened, normalised matrix M:
 
         M   = X0^T A X0 / c,      c = min(||X0^T A X0||_F, ||X0^T A X0||_inf) >= lambda_max
-        Y_0 = M,  Z_0 = I,        T_j = (3 I - Z_j Y_j) / 2,
-        Y_{j+1} = Y_j T_j,        Z_{j+1} = T_j Z_j          (Z_j -> M^-1/2, Y_j -> M^1/2)
-        S   = X0 Z / sqrt(c)
+        Y_0 = M,  Z_0 = I,        T_j = (3 I - alpha_j Z_j Y_j) / 2,
+        Y_{j+1} = sqrt(alpha_j) Y_j T_j,    Z_{j+1} = sqrt(alpha_j) T_j Z_j
+        S   = X0 Z / sqrt(c)                            (Z_j -> M^-1/2, Y_j -> M^1/2)
 
-    Three GEMMs per iteration.  The eigenvalues of M lie in (0, 1], where the scalar map
-    t -> t (3 - t)^2 / 4 of the product Z_j Y_j increases monotonically to 1, quadratically
-    near the end; so the iteration converges for every SPD A and nonsingular X0, in about
-    log(kappa(M)) / log(9/4) + 4 steps.  Each entry stops at the first j with residual
+    Three GEMMs per iteration.  Y_j = M Z_j throughout, and the eigenvalues t of Z_j Y_j stay
+    in (0, 1]: each step maps t to g(alpha_j t), g(t) = t (3 - t)^2 / 4, which is positive and
+    at most 1 for 0 < t < 3.  So for every SPD A, nonsingular X0 and alpha_j in [1, 3) the
+    iteration converges, quadratically at the end.  alpha_j only sets the speed: with a lower
+    bound ``lower`` <= lambda_min(X0^T A X0), the spectrum of Z_j Y_j lies in [l_j, 1],
+    l_0 = lower / c, and
+
+        alpha_j = 3 / (1 + sqrt(l_j) + l_j),    l_{j+1} = g(alpha_j l_j)
+
+    balances g(alpha_j l_j) = g(alpha_j) (the same as 3 (1 - sqrt l) / (1 - l^(3/2)), without
+    its 0 / 0 at l = 1).  Small eigenvalues then grow by about 6.75 rather than 2.25 per step.
+    Without ``lower``, alpha_j = 1.  Each entry stops at the first j with residual
 
         r_j = ||I - Z_j Y_j||_F <= tol
 
@@ -133,6 +142,8 @@ def inverse_sqrt(
     warm_start : [..., m, m] nonsingular X0, batch dims broadcasting with A's; None = identity.
     tol : residual tolerance; None = 100 sqrt(m) eps (dtype's eps).
     max_iter : most iterations, >= 0.
+    lower : lower bound of the eigenvalues of X0^T A X0 (of A without a warm start), a float
+        or a tensor broadcastable to the batch dims; None = no scaling.
 
     Returns
     -------
@@ -151,6 +162,7 @@ def inverse_sqrt(
     eye = torch.eye(m, dtype=A.dtype, device=A.device)
     Y, Z = M / c, eye.expand_as(M)
     R = eye - Y
+    low = None if lower is None else torch.as_tensor(lower, dtype=A.dtype, device=A.device)[..., None, None] / c
     iterations = torch.zeros(M.shape[:-2], dtype=torch.int64, device=A.device)
     converged = torch.zeros(M.shape[:-2], dtype=torch.bool, device=A.device)
     for j in range(max_iter + 1):
@@ -159,9 +171,16 @@ def inverse_sqrt(
         converged = converged | newly
         if j == max_iter or bool(converged.all()):
             break
-        T = eye + 0.5 * R
+        if low is None:
+            T, gain = eye + 0.5 * R, 1.0
+        else:
+            sl = low.clamp(0, 1).sqrt()
+            alpha = 3 / (1 + sl + sl * sl)
+            T, gain = 0.5 * (3 * eye - alpha * (eye - R)), alpha.sqrt()
+            t = alpha * low
+            low = t * (3 - t) ** 2 / 4
         done = converged[..., None, None]
-        Y, Z = torch.where(done, Y, Y @ T), torch.where(done, Z, T @ Z)
+        Y, Z = torch.where(done, Y, gain * (Y @ T)), torch.where(done, Z, gain * (T @ Z))
         R = eye - Z @ Y
     iterations = torch.where(converged, iterations, max_iter)
     S = Z / c.sqrt()
@@ -242,7 +261,7 @@ def etkf_weights(
         W = sqrt(k) S,    w = S S^T C (y - ym).
 
     Without a warm start S = A^-1/2 and W is the symmetric root (the eigh result, to the
-    tolerance).  With ``warm_start`` = W_prev (the W this function returned for the previous
+    tolerance); the iteration is scaled by the known lambda_min(A) = k / rho.  With ``warm_start`` = W_prev (the W this function returned for the previous
     frame, any solver) the iteration starts from X0 = P W_prev P / sqrt(k) + sqrt(rho / k) 1 1^T / m,
     P = I - 1 1^T / m: X0 and X0^T map 1 to sqrt(rho / k) 1 like A^-1/2, hence
     S = X0 (X0^T A X0)^-1/2 does too and W 1 = sqrt(rho) 1 whatever the warm start holds.  That
@@ -335,8 +354,8 @@ def etkf_weights(
     elif solver == "cholesky":
         w, W = _cholesky_weights(A, Cd, k)
     else:
-        root = 1 / math.sqrt(prior) if prior is not None else torch.sqrt(rho / k)[..., None, None]
-        w, W = _newton_schulz_weights(A, Cd, k, root, warm_start, tol, max_iter, workers)
+        w, W = _newton_schulz_weights(A, Cd, k, prior if prior is not None else k / rho, warm_start, tol,
+                                      max_iter, workers)
     return w[..., 0], W
 
 
@@ -365,20 +384,23 @@ def _cholesky_weights(A, Cd, k):
     return w, W
 
 
-def _newton_schulz_weights(A, Cd, k, root, warm_start, tol, max_iter, workers):
+def _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers):
     """W = sqrt(k) S, w = S S^T Cd with S^T A S = I from :func:`inverse_sqrt`; eigh where it fails.
 
-    ``root`` is sqrt(rho / k), the eigenvalue of A^-1/2 on 1 (a float or [..., 1, 1]).
+    ``prior`` = k / rho (a float or a batch-shaped tensor) is lambda_min(A), on the eigenvector 1
+    (C Y' >= 0 and C Y' 1 = 0).
     """
     m = A.shape[-1]
-    X0 = None
-    if warm_start is not None:
+    if warm_start is None:
+        # the known lambda_min sets the step scaling of inverse_sqrt (fewer iterations)
+        S, _, converged = inverse_sqrt(A, None, tol, max_iter, lower=prior)
+    else:
         X = warm_start / math.sqrt(k)
-        # X0 = P X P + root 1 1^T / m: 1 becomes an eigenvector of X0 and X0^T with A^-1/2's
+        # X0 = P X P + prior^-1/2 1 1^T / m: 1 becomes an eigenvector of X0 and X0^T with A^-1/2's
         # eigenvalue, so S 1 = X0 1 and the mean stays preserved whatever the warm start holds.
         X0 = X - X.mean(dim=-2, keepdim=True) - X.mean(dim=-1, keepdim=True) + X.mean(dim=(-2, -1), keepdim=True)
-        X0 = X0 + root / m
-    S, _, converged = inverse_sqrt(A, X0, tol, max_iter)
+        root = 1 / math.sqrt(prior) if isinstance(prior, float) else prior.rsqrt()[..., None, None]
+        S, _, converged = inverse_sqrt(A, X0 + root / m, tol, max_iter)
     failed = ~converged
     if bool(failed.any()):
         idx = failed.nonzero(as_tuple=True)

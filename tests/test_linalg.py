@@ -249,6 +249,21 @@ def test_inverse_sqrt_cold_start_is_symmetric_root():
     torch.testing.assert_close(S.mT @ A @ S, eye.expand_as(A), rtol=0, atol=1e-12)
 
 
+def test_inverse_sqrt_lower_bound_scaling():
+    *_, A = _spd_problem(27)
+    d, V = torch.linalg.eigh(A)
+    exact = (V * d.rsqrt()[..., None, :]) @ V.mT
+    _, plain, _ = inverse_sqrt(A)
+    S, scaled, converged = inverse_sqrt(A, lower=7.0)  # lambda_min(A) = (m - 1) / rho, rho = 1
+    assert converged.all() and (scaled < plain).all()
+    torch.testing.assert_close(S, exact, rtol=1e-12, atol=1e-13)
+    # a wrong bound only changes the speed: alpha_j in [1, 3) keeps the iteration convergent
+    for lower in (1e-6, torch.tensor([0.1, 50.0, 1e4, 7.0], dtype=torch.float64)):
+        S, _, converged = inverse_sqrt(A, lower=lower)
+        assert converged.all()
+        torch.testing.assert_close(S, exact, rtol=1e-12, atol=1e-13)
+
+
 def test_inverse_sqrt_warm_start_from_perturbed_matrix():
     Xf_prev, H, y, r_inv, _ = _spd_problem(21)
     _, W_prev = etkf_weights(H @ Xf_prev, y, r_inv)
