@@ -19,7 +19,7 @@ forgotten mean over frames and over the channel's n_c rows. Two channels c: the 
 and the differences of the slopes of horizontally or vertically neighbouring subapertures (x and y components,
 nu = 2; the differential image motion of a DIMM). The differences carry the same information on r0 with about half
 the sampling error: the slope variance is spread over all spatial scales (spectrum f^(-5/3)), and the scales of the
-pupil, which the wind renews only slowly, make up about half of it; the differences remove them.
+pupil, which the wind renews only slowly, make up about half of it; the differences suppress them.
 """
 from __future__ import annotations
 
@@ -159,7 +159,8 @@ class TurbulenceEstimator:
     1. Turbulent lag-0 moment, extrapolated from the noise-free lags 1, 2, 3 by the local power law
        C(0) - C(tau) = a tau^beta:
 
-           C^t(0) = C(1) + (C(1) - C(2)) / (2^beta - 1),   (C(1) - C(2)) / (C(2) - C(3)) = (2^beta - 1) / (3^beta - 2^beta),
+           C^t(0) = C(1) + (C(1) - C(2)) / (2^beta - 1),
+           (C(1) - C(2)) / (C(2) - C(3)) = (2^beta - 1) / (3^beta - 2^beta),
 
        beta clipped to [1, 2]. beta = 5/3 for point phase differences of a Kolmogorov phase (Fried slopes,
        v tau dt << d); beta = 2 where the phase is smooth on the scale of the shift (a real, subaperture-averaging
@@ -200,8 +201,9 @@ class TurbulenceEstimator:
 
     .. note::
         The estimates assume frozen flow of the configured layers up to one common speed scale: a layer profile
-        that is wrong in its relative speeds, directions or fractions biases w. r0 and sigma_w^2 depend on the
-        profile only through the lag-1..3 extrapolation, i.e. hardly.
+        that is wrong in its relative speeds, directions or fractions biases w. r0 depends on the profile only
+        through M_Delta(w tau_a), 9 % below M_Delta(0) for the paper's profile, and sigma_w^2 not at all (the
+        extrapolation is fitted to the data).
     """
 
     def __init__(self, geometry: Geometry, fried: FriedModel, L0: float, speeds, directions_deg, fractions,
@@ -210,7 +212,8 @@ class TurbulenceEstimator:
         if not isinstance(geometry, Geometry):
             raise ValueError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(fried, FriedModel) or fried.shape != (geometry.n_slopes, geometry.n_actuators):
-            raise ValueError(f"fried must be the FriedModel of geometry (shape {(geometry.n_slopes, geometry.n_actuators)})")
+            shape = (geometry.n_slopes, geometry.n_actuators)
+            raise ValueError(f"fried must be the FriedModel of geometry (shape {shape}), got {fried!r}")
         self.L0 = _positive("L0", L0)
         self.dt = _positive("dt", dt)
         self.speeds, self.directions_deg, self.fractions = _layers(speeds, directions_deg, fractions)

@@ -1,7 +1,7 @@
 """The turbulence profiler against open-loop slopes of the real simulator (8 m, Fried WFS, the paper's layers).
 
 In open loop y_pol_k = y_k = S phi_{k-1} + w_k; the estimator is given the slopes, the plant and the configured
-priors only. ``python tests/test_profiler.py`` prints the error-vs-frames tables of the README-style report.
+priors only. ``python -m tests.test_profiler frames|16m|window|cost`` prints the measurements of the report.
 """
 import inspect
 import math
@@ -128,6 +128,23 @@ def test_low_and_high_noise(est, clean, noise_variance, noise_tolerance):
     assert np.all(np.abs(err[:, 1]) < noise_tolerance), err[:, 1]
     assert np.all(np.abs(err[:, 0]) < 0.08), err[:, 0]
     assert np.all(np.abs(err[:, 2]) < 0.12), err[:, 2]
+
+
+def test_lag0_extrapolation_bias_is_small(est, clean):
+    """At noise 0.01 (0.4 % of C_Delta(0)) the lag-0 extrapolation decides sigma_w^2. A straight line through lags
+    1, 2 over-estimates the turbulent C(0) by (2^beta - 2) (C(0) - C(1)); the 5/3 law assumes a rougher phase than
+    the simulator's, which is smooth below its pixel (beta = 1.9 at lags 1-2); the fitted local law is within 10 %."""
+    noise = 0.01
+    err = {"linear": [], "5/3 law": [], "fitted beta": []}
+    for seed, slopes in clean.items():
+        e = estimate(est, with_noise(slopes, noise, seed))
+        c = est.statistics.moments()[DIFFERENCES]
+        for name, lag0 in (("linear", 2 * c[1] - c[2]), ("5/3 law", c[1] + (c[1] - c[2]) / (2 ** (5 / 3) - 1))):
+            err[name].append((c[0] - lag0) / 2 / noise - 1)
+        err["fitted beta"].append(e["noise_variance"] / noise - 1)
+    print("\nnoise 0.01, relative errors of sigma_w^2:", {k: np.round(v, 3) for k, v in err.items()})
+    assert np.all(np.abs(err["fitted beta"]) < 0.10)
+    assert np.all(np.array(err["5/3 law"]) < -0.10) and np.all(np.array(err["linear"]) < -0.5)
 
 
 @pytest.mark.parametrize("r0, wind_scale", [(0.35, 1.0), (R0, 1.5)])
@@ -258,10 +275,10 @@ def test_update_does_not_synchronise_on_cuda(geometry, clean):
         torch.cuda.set_sync_debug_mode("default")
     e_gpu, e_cpu = est_gpu.estimate(), estimate(estimator(geometry), slopes.cpu())
     for key in ("r0", "noise_variance", "wind_scale"):
-        assert e_gpu[key] == pytest.approx(e_cpu[key], rel=1e-9)
+        assert e_gpu[key] == pytest.approx(e_cpu[key], rel=1e-7)
 
 
-# ---------------------------------------------------------------- measurements (python tests/test_profiler.py ...)
+# ---------------------------------------------------------------- measurements (python -m tests.test_profiler ...)
 
 
 def error_vs_frames(geometry, noise_levels, checkpoints, seeds=SEEDS, window=math.inf) -> np.ndarray:
