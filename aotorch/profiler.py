@@ -166,7 +166,8 @@ class TurbulenceEstimator:
        v tau dt << d); beta = 2 where the phase is smooth on the scale of the shift (a real, subaperture-averaging
        Shack-Hartmann; a simulated phase below its grid scale); the data choose. A straight line through lags 1, 2
        (beta = 1) would over-estimate C^t(0) by (2^beta - 2) (C(0) - C(1)) = 0.59 D_s(1) for beta = 5/3, D_s(1) the
-       lag-1 temporal structure function of the slopes.
+       lag-1 temporal structure function of the slopes; a fixed beta = 2 on a 5/3 law would under-estimate it by
+       0.14 D_s(1) (0.18 D_s(1) on the model curve of the paper's profile).
     2. Noise variance: sigma_w^2 = (C_Delta(0) - C^t_Delta(0)) / nu_Delta (white noise adds to lag 0 only),
        clipped at 0.
     3. Wind scale: the r0-free, noise-free ratio of two lags tau_a = round(L / 3) and tau_b = L,
