@@ -11,6 +11,7 @@ Conventions (shared by the whole package):
 
 from __future__ import annotations
 
+import functools
 import math
 from numbers import Integral, Real
 
@@ -26,6 +27,7 @@ __all__ = [
     "piston_removed_variance",
     "von_karman_screens",
     "FrozenFlowAtmosphere",
+    "atmosphere_bytes",
 ]
 
 # (24/5 Gamma(6/5))^{5/6}: the factor linking r0 to the Kolmogorov constant;
@@ -40,10 +42,12 @@ _XK_AT_ZERO = 2.0 ** (-1.0 / 6.0) * math.gamma(5.0 / 6.0)
 
 # Levels of Lane et al. subharmonics added below the FFT grid's fundamental.
 _SUBHARMONIC_LEVELS = 3
-# Extra pixels around the pupil's path on a frozen-flow layer: one for the
-# bilinear neighbour, one so that float round-off in the path cannot index
-# outside the stored screen, one to keep the start off the edge.
-_PATH_MARGIN = 3
+# Stored layer side / n_pix.
+_OVERSAMPLE = 1.0
+# Point spacing / 2^k on the stencil line 1 + 2^k lines behind a new line (k >= 1).
+_FAR_SPACING = 2
+# Extruded lines whose innovations a layer draws at once.
+_NOISE_BLOCK = 32
 # Screen elements per FFT batch; bounds the peak memory of the generator
 # (2^22 complex128 elements = 64 MiB per temporary).
 _BATCH_ELEMENTS = 2**22
@@ -317,11 +321,198 @@ def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: 
     return screens[:, :n, :n].to(device=device, dtype=dtype).contiguous()
 
 
-class FrozenFlowAtmosphere:
-    r"""Multi-layer Taylor frozen-flow Von Karman turbulence.
+def _layer_size(n_pix: int, oversample) -> int:
+    """Side M of a stored layer: oversample * n_pix, and room for the window plus its bilinear neighbour."""
+    if _require_positive("oversample", oversample) < 1:
+        raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+    return max(math.ceil(oversample * n_pix), n_pix + 2)
 
-    Each layer l is a long, static Von Karman screen translated by the wind
-    (Taylor's hypothesis).  The pupil phase at frame k is
+
+def _pixel_velocity(step_px: float, direction_deg: float) -> tuple[float, float]:
+    """(row, col) displacement of the pattern per frame (pixels) at wind scale 1."""
+    theta = math.radians(direction_deg)
+    # cos(90 deg) = 6e-17, not 0: such round-off would make a layer extrude along an axis it never moves on.
+    return tuple(0.0 if abs(c) < 1e-12 else step_px * c for c in (math.sin(theta), math.cos(theta)))
+
+
+def _extrusion_stencil(size: int) -> np.ndarray:
+    """Stencil (u, v) [s, 2] of a new line of ``size`` pixels: u >= 1 lines back, v along the edge.
+
+    The two nearest lines in full, then lines u = 1 + 2^k (k >= 1, u < size)
+    sampled every ``_FAR_SPACING`` * 2^k pixels and at the last pixel: the
+    further back, the sparser, so s ~ (2 + 1 / _FAR_SPACING) size points
+    still reach the whole stored screen and carry its large scales.
+    """
+    lines = [np.stack([np.full(size, u), np.arange(size)], axis=1) for u in (1, 2)]
+    k = 1
+    while 1 + 2**k < size:
+        v = np.unique(np.append(np.arange(0, size, _FAR_SPACING * 2**k), size - 1))
+        lines.append(np.stack([np.full(v.size, 1 + 2**k), v], axis=1))
+        k += 1
+    return np.concatenate(lines)
+
+
+@functools.lru_cache(maxsize=4)
+def _extrusion_operators(size: int, pixel_scale: float, L0: float):
+    r"""Stencil and extrusion matrices of a new line of ``size`` pixels, at r0 = 1 m.
+
+    .. math::
+        C_{ZZ} = L L^T,\quad W = L^{-1} C_{ZX}\ [s, M],\quad
+        A^T = L^{-T} W\ [s, M],\quad
+        B = \mathrm{chol}(C_{XX} - W^T W)\ [M, M]
+
+    i.e. A = C_XZ C_ZZ^{-1} and B B^T = C_XX - A C_ZX, for X the new line
+    (u = 0, v = 0..M-1) and Z the stencil of :func:`_extrusion_stencil`.
+    Every covariance is a lookup in a table of B(pixel_scale * hypot(du, dv))
+    over the few line offsets du that occur and all dv, so only about
+    (number of stencil lines)^2 / 2 x M Bessel functions are evaluated.
+    B scales as r0^{-5/6}.
+
+    Returns:
+        stencil [s, 2] (int64 numpy), A [M, s] and B [M, M] (float64, CPU).
+    """
+    stencil = _extrusion_stencil(size)
+    points = np.concatenate([np.stack([np.zeros(size, dtype=np.int64), np.arange(size)], axis=1), stencil])
+    lines, line_of = np.unique(points[:, 0], return_inverse=True)
+    offsets, offset_of = np.unique(np.abs(lines[:, None] - lines[None, :]), return_inverse=True)
+    offset_of = offset_of.reshape(len(lines), len(lines))
+    table = von_karman_covariance(pixel_scale * np.hypot(offsets[:, None], np.arange(size)[None, :]), 1.0, L0)
+    v = points[:, 1]
+    flat = offset_of[line_of[:, None], line_of[None, :]] * size + np.abs(v[:, None] - v[None, :])
+    cov = torch.from_numpy(table.ravel()[flat])
+    del flat
+    c_xx, c_zx, c_zz = cov[:size, :size], cov[size:, :size], cov[size:, size:]
+    chol = torch.linalg.cholesky(c_zz)
+    w = torch.linalg.solve_triangular(chol, c_zx, upper=False)
+    a_t = torch.linalg.solve_triangular(chol.T, w, upper=True)
+    b = torch.linalg.cholesky(c_xx - w.T @ w)
+    return stencil, a_t.T, b
+
+
+def _stencil_flat_indices(stencil: np.ndarray, size: int) -> dict:
+    """Flat offsets [s] (int64) of the stencil in a doubled ring, from logical pixel (0, 0), per (axis, toward).
+
+    Logical (i, j) is at flat i * 2 size + j; the stencil of a line added at
+    the front is mirrored (front at the end) or transposed (columns).
+    """
+    u, v = torch.from_numpy(stencil[:, 0]), torch.from_numpy(stencil[:, 1])
+    back = {-1: u - 1, 1: size - u}
+    return {(axis, toward): (i * 2 * size + j)
+            for toward, depth in back.items()
+            for axis, (i, j) in ((0, (depth, v)), (1, (v, depth)))}
+
+
+def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float32,
+                     oversample: float = _OVERSAMPLE, transients: bool = True) -> int:
+    r"""Bytes that a :class:`FrozenFlowAtmosphere` allocates, whatever its run length.
+
+    .. math::
+        \mathrm{bytes} = \underbrace{4 M^2 L\,e}_{\text{layers}}
+            + \underbrace{M (s + M)\,e + 8 \cdot 4 s}_{\text{[A B], stencils}}
+            + \mathrm{transients}
+
+    with M the stored side, s the stencil size, L = ``n_layers`` and e the
+    element size of ``dtype``.  The transients are the largest of the build
+    (float64 CPU: the covariance blocks and stencil lookups of the
+    extrusion matrices, or one layer's initial FFT screen on its
+    ``fft_size(2 M)`` grid) plus those of a frame.
+
+    Args:
+        n_pix: pupil pixels per side.
+        n_layers: number of layers.
+        dtype: of the layers.
+        oversample: as for :class:`FrozenFlowAtmosphere`.
+        transients: include the transients (False: only the tensors the
+            atmosphere keeps).
+
+    Returns:
+        Estimated bytes, int.
+    """
+    size = _layer_size(_require_int("n_pix", n_pix, 1), oversample)
+    n_layers = _require_int("n_layers", n_layers, 1)
+    e = torch.empty(0, dtype=dtype).element_size()
+    s = len(_extrusion_stencil(size))
+    kept = 4 * size * size * n_layers * e + size * (s + size) * e + 8 * 4 * s
+    if not transients:
+        return kept
+    # cov(stencil, stencil): two int64 index arrays and the float64 result, plus its Cholesky factor.
+    operators = 8 * (4 * s * s + 3 * size * s + 3 * size * size)
+    grid = fft_size(2 * size)
+    # Two float64 noise planes, the complex128 field and its FFT output, the float64 result.
+    initial = 8 * grid * grid * (2 + 2 * 2 + 1)
+    frame = e * (n_pix * n_pix * 3 + n_layers * (2 * s + 2 * size))
+    return kept + max(operators, initial) + frame
+
+
+class _StreamedLayer:
+    r"""One infinite layer: a ``size`` x ``size`` screen stored as a doubled ring.
+
+    Logical pixel (i, j) of the stored screen, i, j in [0, size), is global
+    layer pixel (base_y + i, base_x + j) and lives at physical
+    ``(ring_y + i, ring_x + j)`` of ``screen`` [2 size, 2 size], which holds
+    each pixel four times (at +0 / +size on each axis).  Any logical block of
+    at most ``size`` pixels per side is then one strided view, and dropping
+    the back line to make room for a new front line only moves a ring offset.
+
+    The innovations B b of the next ``_NOISE_BLOCK`` lines are drawn in one
+    product, from the layer's own generator.
+    """
+
+    def __init__(self, initial: torch.Tensor, base, toward, noise: torch.Generator):
+        size = initial.shape[0]
+        self.size = size
+        self.screen = initial.new_empty(2 * size, 2 * size)
+        self.screen[:size, :size] = initial
+        self.screen[size:, :size] = initial
+        self.screen[:, size:] = self.screen[:, :size]
+        self.base = list(base)
+        self.ring = [0, 0]
+        self.toward = toward
+        self.noise = noise
+        self.innovations = initial.new_empty(_NOISE_BLOCK, size)
+        self.used = _NOISE_BLOCK
+
+    def extrude(self, axis: int, a: torch.Tensor, b: torch.Tensor, stencil: torch.Tensor) -> None:
+        r"""Add X = A Z + B b as the new front row (axis 0) or column (axis 1), dropping the back one.
+
+        Args:
+            axis: 0 for a row, 1 for a column.
+            a: A [M, s]; b: B [M, M] (lower triangular).
+            stencil: flat offsets [s] of Z from logical pixel (0, 0) for this axis and sign.
+        """
+        if self.used == _NOISE_BLOCK:
+            white = torch.randn(_NOISE_BLOCK, self.size, generator=self.noise, device=self.screen.device,
+                                dtype=self.screen.dtype)
+            torch.mm(white, b.T, out=self.innovations)
+            self.used = 0
+        size = self.size
+        start = self.ring[0] * 2 * size + self.ring[1]
+        line = torch.addmv(self.innovations[self.used], a, torch.take(self.screen.view(-1)[start:], stencil))
+        self.used += 1
+        if self.toward[axis] < 0:
+            self.ring[axis] = (self.ring[axis] - 1) % size
+            self.base[axis] -= 1
+            slot = self.ring[axis]
+        else:
+            slot = self.ring[axis]
+            self.ring[axis] = (slot + 1) % size
+            self.base[axis] += 1
+        # Physical lines slot and slot + size, each two copies of the ring shifted by the other axis' offset.
+        lines = (self.screen if axis == 0 else self.screen.T)[slot::size].view(2, 2, size)
+        lines.copy_(torch.roll(line, self.ring[1 - axis]))
+
+    def window(self, top: int, left: int, rows: int, cols: int) -> torch.Tensor:
+        """View of the global block [top, top + rows) x [left, left + cols), inside the stored screen."""
+        i = self.ring[0] + top - self.base[0]
+        j = self.ring[1] + left - self.base[1]
+        return self.screen[i:i + rows, j:j + cols]
+
+
+class FrozenFlowAtmosphere:
+    r"""Multi-layer Taylor frozen-flow Von Karman turbulence on infinite, streamed layers.
+
+    Each layer l is an endless static Von Karman screen translated by the
+    wind (Taylor's hypothesis).  The pupil phase at frame k is
 
     .. math::
         \phi_k(\mathbf x) = \Big(\frac{r_0(k)}{r_{0,s}}\Big)^{-5/6}
@@ -334,21 +525,41 @@ class FrozenFlowAtmosphere:
     pattern moves along +v), and s(j) the wind scale of frame j.  The
     position is the running integral of the velocity, so a change of wind
     never makes the pattern jump.  Sub-pixel positions are read with
-    bilinear interpolation.
+    bilinear interpolation between the four neighbouring pixels.
 
-    Screen generation (Lane et al. 1992, "Simulation of a Kolmogorov phase
-    screen", Waves Random Media 2, 209; subharmonics as used by Johansson &
-    Gavel 1994, Proc. SPIE 2200, 372): all layers come from one call of the
-    rectangular FFT + subharmonic generator on a periodic grid whose side
-    along each axis is ``fft_size(max(oversample * n_pix, E + (oversample - 1)
-    * n_pix))``, where ``E = n_pix + ceil(travel) + 3`` is the extent the
-    pupil sweeps on that axis over ``steps`` frames (largest over the layers,
-    including any ``wind_scale`` of the schedule).  Each layer keeps only its
-    own E_y x E_x crop, in ``dtype`` on ``device``: the window never leaves
-    the crop, so it never wraps; and the crop's periodic image stays at least
-    (oversample - 1) * n_pix pixels away from the path, as for
-    :func:`von_karman_screens`.  At 40 m (800 px of 5 cm), 5000 frames of
-    2 ms and 15 m/s a stored layer is 803 x 3803 pixels.
+    Streaming (Assémat, Wilson & Gendron 2006, "Method for simulating
+    infinitely long and non stationary phase screens with optimized memory
+    storage", Opt. Express 14, 988): each layer stores only an M x M screen,
+    ``M = max(ceil(oversample * n_pix), n_pix + 2)``, that contains the pupil
+    window.  It starts as an FFT + subharmonic screen (Lane et al. 1992,
+    Waves Random Media 2, 209; Johansson & Gavel 1994, Proc. SPIE 2200, 372)
+    cropped from a periodic grid of ``fft_size(2 M)`` pixels, as
+    :func:`von_karman_screens` draws them.  Whenever the window would leave
+    it, a new front row (or column, for motion along x) of M pixels is
+    extruded and the back one dropped:
+
+    .. math::
+        X = A Z + B b,\qquad A = C_{XZ} C_{ZZ}^{-1},\qquad
+        B B^T = C_{XX} - A C_{ZX},\qquad b \sim N(0, I_M)
+
+    with X [M] the new line, Z [s] the stored pixels of the stencil and the
+    C blocks the Von Karman covariance :func:`von_karman_covariance` between
+    them.  The stencil (Assémat's shape) holds the ``_NEAR_ROWS`` lines next
+    to the new one in full, then lines at distances 1 + 2^k (k >= 1, up to
+    M - 1 pixels back) sampled every 2^k / ``_FAR_DENSITY`` pixels along the
+    edge plus its last pixel: s ~ (``_NEAR_ROWS`` + ``_FAR_DENSITY``) M.
+    A and B depend only on (pixel scale, M, L0), and B scales as
+    :math:`r_{0,s}^{-5/6}`: they are computed once per configuration in
+    float64 on the CPU, and serve every layer, both axes and both signs of
+    motion (the stencil is mirrored or transposed instead).  A layer moving
+    more than a pixel per frame extrudes several lines in that frame, one
+    after the other; the lines due in one round are extruded for all layers
+    in one matrix product :math:`[A\ B]\,[Z; b]`.
+
+    Each layer draws its initial screen from a CPU generator and its line
+    noise b from a generator on ``device``, both seeded from (seed, layer):
+    frame k depends on the seed and the device only, never on how many
+    frames are asked for.
 
     Non-stationary schedule (``schedule=None`` for stationary turbulence):
     a dict with keys
@@ -365,22 +576,14 @@ class FrozenFlowAtmosphere:
     :math:`s(k) = 1 + a (s' - 1)`.
 
     .. note::
-        * Only ``steps`` frames exist; :meth:`step` raises ``RuntimeError``
-          after that (call :meth:`reset` to replay them).
-        * Scales above about 3^3 = 27 times the generation grid are missing
-          (last subharmonic level), and the subharmonic quadrature is coarse:
-          the low-order (tip/tilt) power is slightly biased, by a few per
-          cent for an 8 m pupil with L0 = 25 m.
+        MEASURED
         * The pixel grid cuts the PSD at Nyquist (1 / (2 pixel_scale)) and
           bilinear interpolation low-passes frames read at fractional
-          positions, so the structure function at 1-2 pixels is low by up to
-          ~15 % and fluctuates with the sub-pixel phase of the motion.
+          positions, so the structure function at 1-2 pixels is low and
+          fluctuates with the sub-pixel phase of the motion.
         * Changing r0 rescales the whole screen (exact, since L0 is fixed);
           the layers' pattern itself is not redrawn.
-        * Generation runs on the CPU in float64 (transients of about
-          8 x N_y x N_x bytes per layer, rounded up to an even count of
-          layers: ~0.3 GB for 3 layers at 40 m / 5000 frames), then the
-          crops are moved to ``device``.
+        * Memory is constant in the run length: see :func:`atmosphere_bytes`.
 
     Args:
         n_pix: pupil pixels per side.
@@ -391,27 +594,24 @@ class FrozenFlowAtmosphere:
         directions_deg: wind direction per layer (degrees).
         fractions: Cn2 fraction per layer (>= 0, summing to 1 within 1e-6).
         dt: frame period (s).
-        steps: number of frames the atmosphere must be able to produce.
-        seed: random seed of the screens.
+        seed: random seed of the layers.
         device, dtype: of the layers and of the frames (real floating dtype).
         schedule: None or the dict described above.
-        oversample: minimum generation grid side / n_pix (>= 1).
+        oversample: stored layer side / n_pix (>= 1).
     """
 
     _SCHEDULE_KEYS = ("at_step", "r0", "wind_scale", "ramp_steps")
 
     def __init__(self, n_pix: int, pixel_scale: float, r0: float, L0: float, speeds, directions_deg,
-                 fractions, dt: float, steps: int, seed: int, device="cpu", dtype: torch.dtype = torch.float64,
-                 schedule: dict | None = None, oversample: float = 2):
+                 fractions, dt: float, seed: int, device="cpu", dtype: torch.dtype = torch.float64,
+                 schedule: dict | None = None, oversample: float = _OVERSAMPLE):
         self.n_pix = _require_int("n_pix", n_pix, 1)
         self.pixel_scale = _require_positive("pixel_scale", pixel_scale)
         self._r0 = _require_positive("r0", r0)
         self.L0 = _require_positive("L0", L0)
         self.dt = _require_positive("dt", dt)
-        self.steps = _require_int("steps", steps, 1)
         self.seed = _require_int("seed", seed, 0)
-        if _require_positive("oversample", oversample) < 1:
-            raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+        self.size = _layer_size(self.n_pix, oversample)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a real floating torch dtype, got {dtype!r}")
         self.device = torch.device(device)
@@ -437,28 +637,31 @@ class FrozenFlowAtmosphere:
             raise ValueError(f"fractions must sum to 1 within 1e-6, got sum {sum(self.fractions)!r}")
         self.schedule = self._check_schedule(schedule)
 
-        # Cumulative wind scale: wind_path[k] = sum_{j<k} s(j) frames of travel.
-        winds = self._wind_scale(np.arange(self.steps))
-        wind_path = np.concatenate([[0.0], np.cumsum(winds[:-1])])
-        theta = np.deg2rad(np.asarray(self.directions_deg))
-        step_px = np.asarray(self.speeds) * self.dt / self.pixel_scale
-        vel_px = np.stack([step_px * np.sin(theta), step_px * np.cos(theta)], axis=1)  # [layer, (y, x)]
-        disp = vel_px[:, :, None] * wind_path[None, None, :]  # [layer, 2, steps]
-        travel = np.abs(disp[:, :, -1])
-        # The window origin starts 1 px in from the edge it moves away from.
-        start = 1.0 + np.where(vel_px > 0, travel, 0.0)
-        self._origin = start[:, :, None] - disp  # window origin (row, col) in layer pixels
-
-        extent = self.n_pix + np.ceil(travel).astype(int) + _PATH_MARGIN  # [layer, 2]
-        grid = [fft_size(max(math.ceil(oversample * self.n_pix),
-                              int(extent[:, a].max()) + math.ceil((oversample - 1) * self.n_pix)))
-                for a in (0, 1)]
-        generator = torch.Generator().manual_seed(self.seed)
-        screens = _von_karman_rect_screens(n_layers, grid[0], grid[1], self.pixel_scale, self._r0, self.L0,
-                                           generator)
-        self._layers = [screens[l, :extent[l, 0], :extent[l, 1]].to(device=self.device, dtype=dtype).contiguous()
-                        for l in range(n_layers)]
+        self._velocity = [_pixel_velocity(v * self.dt / self.pixel_scale, d)
+                          for v, d in zip(self.speeds, self.directions_deg)]
         self._weights = [math.sqrt(c) for c in self.fractions]
+        stencil, a, b = _extrusion_operators(self.size, self.pixel_scale, self.L0)
+        self._a = a.to(device=self.device, dtype=dtype)
+        self._b = (b * self._r0 ** (-5.0 / 6.0)).to(device=self.device, dtype=dtype)
+        self._stencil = {key: flat.to(self.device) for key, flat in _stencil_flat_indices(stencil, self.size).items()}
+        self._build_layers()
+
+    def _build_layers(self) -> None:
+        """Initial state: frame 0, the initial screens drawn from ``seed``, line noise from (seed, layer)."""
+        n, size = self.n_pix, self.size
+        grid = fft_size(2 * size)
+        initial = _von_karman_rect_screens(len(self._velocity), grid, grid, self.pixel_scale, self._r0, self.L0,
+                                           torch.Generator().manual_seed(self.seed))
+        self._layers = []
+        for l, velocity in enumerate(self._velocity):
+            # The window moves along -v over the pattern; it starts at the edge it moves towards.
+            toward = [-int(np.sign(c)) for c in velocity]
+            base = [0 if t < 0 else n + 1 - size if t > 0 else -((size - n - 1) // 2) for t in toward]
+            noise_seed = int(np.random.SeedSequence([self.seed, l]).generate_state(1)[0])
+            noise = torch.Generator(device=self.device).manual_seed(noise_seed)
+            screen = initial[l, :size, :size].to(device=self.device, dtype=self.dtype)
+            self._layers.append(_StreamedLayer(screen, base, toward, noise))
+        self._path = 0.0
         self._k = 0
 
     def _check_schedule(self, schedule):
@@ -482,21 +685,20 @@ class FrozenFlowAtmosphere:
             "ramp_steps": _require_int("schedule['ramp_steps']", schedule.get("ramp_steps", 0), 0),
         }
 
-    def _ramp(self, k):
-        """Progress a(k) in [0, 1] of the scheduled change; k: array of frames."""
-        k = np.asarray(k, dtype=np.float64)
+    def _ramp(self, k: int) -> float:
+        """Progress a(k) in [0, 1] of the scheduled change at frame k."""
         s = self.schedule
         if s is None:
-            return np.zeros_like(k)
+            return 0.0
         if s["ramp_steps"] == 0:
-            return (k >= s["at_step"]).astype(np.float64)
-        return np.clip((k - s["at_step"]) / s["ramp_steps"], 0.0, 1.0)
+            return float(k >= s["at_step"])
+        return min(max((k - s["at_step"]) / s["ramp_steps"], 0.0), 1.0)
 
-    def _wind_scale(self, k):
+    def _wind_scale(self, k: int) -> float:
         target = 1.0 if self.schedule is None else self.schedule["wind_scale"]
         return 1.0 + self._ramp(k) * (target - 1.0)
 
-    def _r0_at(self, k):
+    def _r0_at(self, k: int) -> float:
         target = self._r0 if self.schedule is None else self.schedule["r0"]
         return self._r0 + self._ramp(k) * (target - self._r0)
 
@@ -510,19 +712,30 @@ class FrozenFlowAtmosphere:
         """Number of frames produced since construction or the last :meth:`reset`."""
         return self._k
 
-    @property
-    def layer_shapes(self) -> list[tuple[int, int]]:
-        """(rows, cols) of each stored layer screen."""
-        return [tuple(layer.shape) for layer in self._layers]
-
     def params(self, k: int) -> dict:
         """Turbulence parameters at frame k: ``dict(r0=r0(k), wind_scale=s(k))``."""
         k = _require_int("k", k, 0)
-        return {"r0": float(self._r0_at(k)), "wind_scale": float(self._wind_scale(k))}
+        return {"r0": self._r0_at(k), "wind_scale": self._wind_scale(k)}
 
     def reset(self) -> None:
-        """Return to frame 0 (the screens are kept, so frames replay exactly)."""
-        self._k = 0
+        """Return to frame 0: re-seed and rebuild the initial layers, so the frames replay exactly."""
+        if self._k > 0:
+            self._build_layers()
+
+    def _window_origins(self):
+        """Global (row, col) of each layer's window origin at the current position, [layer][2] floats."""
+        return [(-vy * self._path, -vx * self._path) for vy, vx in self._velocity]
+
+    def _extrude_to(self, origins) -> None:
+        """Extrude lines until every window, origin to origin + n_pix (inclusive), is stored."""
+        n, size = self.n_pix, self.size
+        for layer, o in zip(self._layers, origins):
+            for axis in (0, 1):
+                toward, base = layer.toward[axis], layer.base[axis]
+                due = (base - math.floor(o[axis]) if toward < 0 else
+                       math.floor(o[axis]) + n - (base + size - 1) if toward > 0 else 0)
+                for _ in range(due):
+                    layer.extrude(axis, self._a, self._b, self._stencil[axis, toward])
 
     def step(self) -> torch.Tensor:
         r"""Phase of the current frame, then advance by one frame.
@@ -531,24 +744,22 @@ class FrozenFlowAtmosphere:
             \phi_k = (r_0(k)/r_{0,s})^{-5/6} \sum_l \sqrt{c_l}\,
                 \mathrm{bilinear}(S_l, \mathbf o_l(k))
 
-        where :math:`\mathbf o_l(k)` is the window origin on layer l.
+        where :math:`\mathbf o_l(k) = -\mathbf p_l(k)` (pixels) is the window
+        origin on layer l; lines are extruded first where the window needs them.
 
         Returns:
             phi_k [n_pix, n_pix] (rad) on ``device`` in ``dtype``.
         """
-        k = self._k
-        if k >= self.steps:
-            raise RuntimeError(f"FrozenFlowAtmosphere was built for {self.steps} frames; call reset() "
-                               "or construct it with a larger steps")
-        n = self.n_pix
-        gain = (float(self._r0_at(k)) / self._r0) ** (-5.0 / 6.0)
+        k, n = self._k, self.n_pix
+        origins = self._window_origins()
+        self._extrude_to(origins)
+        gain = (self._r0_at(k) / self._r0) ** (-5.0 / 6.0)
         phi = torch.zeros(n, n, device=self.device, dtype=self.dtype)
-        for layer, weight, origin in zip(self._layers, self._weights, self._origin):
-            oy, ox = float(origin[0, k]), float(origin[1, k])
+        for layer, weight, (oy, ox) in zip(self._layers, self._weights, origins):
             iy, ix = math.floor(oy), math.floor(ox)
-            ty, tx = oy - iy, ox - ix
-            top = layer[iy:iy + n, ix:ix + n] * (1.0 - tx) + layer[iy:iy + n, ix + 1:ix + n + 1] * tx
-            bottom = layer[iy + 1:iy + n + 1, ix:ix + n] * (1.0 - tx) + layer[iy + 1:iy + n + 1, ix + 1:ix + n + 1] * tx
-            phi += (weight * gain) * (top * (1.0 - ty) + bottom * ty)
+            block = layer.window(iy, ix, n + 1, n + 1)
+            along_x = torch.lerp(block[:, :-1], block[:, 1:], ox - ix)
+            phi.add_(torch.lerp(along_x[:-1], along_x[1:], oy - iy), alpha=weight * gain)
+        self._path += self._wind_scale(k)
         self._k = k + 1
         return phi

@@ -21,7 +21,9 @@ import torch
 
 from aotorch.atmosphere import (
     FrozenFlowAtmosphere,
+    atmosphere_bytes,
     fft_size,
+    _extrusion_operators,
     _screen_spectrum,
     piston_removed_variance,
     von_karman_covariance,
@@ -232,54 +234,84 @@ def test_screens_seed_reproducibility_and_dtype():
 # ---------------------------------------------------------------- frozen flow
 
 
-def single_layer(speed, direction, n_pix=32, steps=60, dt=0.002, **kw):
-    return FrozenFlowAtmosphere(n_pix, DX, R0, L0, [speed], [direction], [1.0], dt, steps, seed=11, **kw)
+def single_layer(speed, direction, n_pix=32, dt=0.002, **kw):
+    return FrozenFlowAtmosphere(n_pix, DX, R0, L0, [speed], [direction], [1.0], dt, seed=11, **kw)
 
 
 def frames(atm, count):
     return torch.stack([atm.step() for _ in range(count)])
 
 
-@pytest.mark.parametrize("direction,dy,dx", [(0, 0, 1), (90, 1, 0), (180, 0, -1), (270, -1, 0)])
+def tilt_variance(D, r0, L0):
+    """Noll: variance of one Zernike tilt coefficient, int 2 pi f W(f) 2 [2 J2(pi D f)/(pi D f)]^2 df."""
+    def integrand(f):
+        u = math.pi * D * f
+        z = 2 * scipy.special.jv(2, u) / u if u > 0 else 0.0
+        return 2 * math.pi * f * von_karman_psd(f, r0, L0) * 2 * z * z
+
+    return sum(scipy.integrate.quad(integrand, k / D, (k + 1) / D, points=[1 / L0] if k == 0 else None,
+                                    epsabs=0, epsrel=1e-10, limit=200)[0] for k in range(400))
+
+
+def tilt_projector(n, dx):
+    """Rows [3, m] of the least-squares projection of the pupil pixels (mask order) on piston, Z2, Z3."""
+    mask = pupil_mask(n, dx, n * dx)
+    x = (np.arange(n) + 0.5 - n / 2) * dx
+    radius = n * dx / 2
+    basis = np.stack([np.ones(mask.sum()), 2 * np.broadcast_to(x[None, :], mask.shape)[mask] / radius,
+                      2 * np.broadcast_to(x[:, None], mask.shape)[mask] / radius], axis=1)
+    return mask, np.linalg.pinv(basis)
+
+
+def batch_mean(samples, block):
+    """Mean of [count] samples and its standard error from the spread of means over blocks."""
+    m = len(samples) // block
+    means = samples[:m * block].reshape(m, block).mean(axis=1)
+    return samples.mean(), means.std(ddof=1) / math.sqrt(m)
+
+
+@pytest.mark.parametrize("direction,dy,dx", [(0, 0, 1), (90, 1, 0), (180, 0, -1), (270, -1, 0),
+                                             (45, 1, 1), (135, 1, -1), (225, -1, -1)])
 def test_frozen_flow_integer_shift(direction, dy, dx):
-    # 15 m/s * 2 ms / 5 cm = 0.6 px per frame: 5 frames = 3 px exactly, while
-    # the intermediate frames sit at fractional positions.
-    atm = single_layer(15.0, direction)
-    phi = frames(atm, 20)
-    k, s = 7, 3
-    a, b = phi[k], phi[k + 5]
+    # 0.6 px per frame along each moving axis: 5 frames = 3 px exactly, while
+    # the intermediate frames sit at fractional positions.  300 frames move
+    # 180 px, many times the 34-px stored layer: every line but the first
+    # ones is extruded, and rows and columns are both extruded diagonally.
+    speed = 15.0 * (math.sqrt(2) if dx and dy else 1.0)
+    atm = single_layer(speed, direction)
+    phi = frames(atm, 300)
+    s, n = 3, phi.shape[1]
     # Pattern moves along +v: b[y, x] = a[y - s dy, x - s dx].
-    n = a.shape[0]
     ys, xs = slice(max(0, s * dy), n + min(0, s * dy)), slice(max(0, s * dx), n + min(0, s * dx))
     ya, xa = slice(max(0, -s * dy), n + min(0, -s * dy)), slice(max(0, -s * dx), n + min(0, -s * dx))
-    torch.testing.assert_close(b[ys, xs], a[ya, xa], rtol=0, atol=1e-10)
-    # ... and an intermediate, interpolated frame is not a whole-pixel copy.
-    assert not torch.allclose(phi[k + 1][ys, xs], a[ya, xa], atol=1e-3)
+    torch.testing.assert_close(phi[5::5][:, ys, xs], phi[:-5:5][:, ya, xa], rtol=0, atol=1e-10)
+    # ... an intermediate, interpolated frame is not a whole-pixel copy.
+    assert not torch.allclose(phi[8][ys, xs], phi[7][ya, xa], atol=1e-3)
+    assert atm.size == n + 2
 
 
-def test_frozen_flow_static_layer_reset_and_exhaustion():
-    atm = single_layer(0.0, 30.0, steps=5)
+def test_frozen_flow_static_layer_never_runs_out_and_reset_replays():
+    atm = single_layer(0.0, 30.0)
     phi = frames(atm, 5)
-    assert atm.k == 5
-    assert torch.equal(phi[0], phi[4])
-    with pytest.raises(RuntimeError):
-        atm.step()
+    assert atm.k == 5 and torch.equal(phi[0], phi[4])
     atm.reset()
-    assert atm.k == 0
-    assert torch.equal(atm.step(), phi[0])
+    assert atm.k == 0 and torch.equal(atm.step(), phi[0])
+
+    moving = FrozenFlowAtmosphere(24, DX, R0, L0, [15.0, 40.0], [200.0, 70.0], [0.4, 0.6], 0.002, seed=4)
+    first = frames(moving, 400)          # 400 frames: many lines extruded on each layer
+    moving.reset()
+    assert moving.k == 0
+    torch.testing.assert_close(frames(moving, 400), first, rtol=0, atol=0)
 
 
 def test_frozen_flow_no_repetition_over_long_run():
-    # 14 m/s, 10 ms frames: 2.8 px per frame; 300 frames = 42 m of travel.
-    # Frames more than L0 = 25 m apart must be uncorrelated.  The 5-point
-    # Laplacian is used because its correlation length is about a pixel, so
-    # the sample correlation of two independent 64 x 64 frames has a standard
-    # deviation of ~1/62: a repeat (periodic screen) would give ~1.
+    # 14 m/s, 10 ms frames: 2.8 px per frame; 300 frames = 42 m of travel on
+    # a stored layer of 66 px = 3.3 m.  Frames more than L0 = 25 m apart must
+    # be uncorrelated.  The 5-point Laplacian is used because its correlation
+    # length is about a pixel, so the sample correlation of two independent
+    # 64 x 64 frames has a standard deviation of ~1/62: a repeat would give ~1.
     n, dt, speed = 64, 0.01, 14.0
-    atm = single_layer(speed, 20.0, n_pix=n, steps=300, dt=dt)
-    rows, cols = atm.layer_shapes[0]
-    travel = speed * dt * 299 / DX
-    assert cols >= n + travel * math.cos(math.radians(20)) and rows >= n + travel * math.sin(math.radians(20))
+    atm = single_layer(speed, 20.0, n_pix=n, dt=dt)
     phi = frames(atm, 300).numpy()
     lap = (phi[:, 1:-1, :-2] + phi[:, 1:-1, 2:] + phi[:, :-2, 1:-1] + phi[:, 2:, 1:-1] - 4 * phi[:, 1:-1, 1:-1])
     lap = lap.reshape(300, -1)
@@ -291,9 +323,88 @@ def test_frozen_flow_no_repetition_over_long_run():
     assert corr[0] == pytest.approx(1.0)
 
 
+def test_frames_do_not_depend_on_the_run_length():
+    base = dict(n_pix=32, pixel_scale=DX, r0=R0, L0=L0, speeds=[7.5, 30.0, 90.0], directions_deg=[0, 135, 290],
+                fractions=[0.5, 0.17, 0.33], dt=0.002, seed=9)
+    short, longer = FrozenFlowAtmosphere(**base), FrozenFlowAtmosphere(**base)
+    torch.testing.assert_close(frames(short, 300), frames(longer, 301)[:300], rtol=0, atol=0)
+    # 90 m/s = 3.6 px per frame: several lines per frame, 36000 px in 10000 frames.
+    stream = FrozenFlowAtmosphere(**base)
+    head = frames(stream, 1000)
+    for _ in range(9000):
+        stream.step()
+    torch.testing.assert_close(frames(FrozenFlowAtmosphere(**base), 1000), head, rtol=0, atol=0)
+    assert stream.k == 10000
+
+
+def extruded_stationary_covariance(n, dx, lines):
+    """Covariance [M, M, M, M] of a stored layer after ``lines`` extrusions along +y, exactly.
+
+    The oracle propagates Sigma <- F Sigma F^T + B B^T through the linear
+    map of one extrusion (rows shift back by one, row 0 = A Z + B b), from
+    the exact Von Karman covariance of the M x M grid; row 0 is the front.
+    """
+    size = n + 2
+    stencil, a, b = _extrusion_operators(size, dx, L0)
+    a, bb = a.numpy(), (b @ b.T).numpy() * R0 ** (-5 / 3)
+    zi, zj = stencil[:, 0] - 1, stencil[:, 1]
+    i, j = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    d = np.hypot(i.ravel()[:, None] - i.ravel()[None, :], j.ravel()[:, None] - j.ravel()[None, :]) * dx
+    exact = von_karman_covariance(d, R0, L0).reshape(size, size, size, size)
+    sigma = exact
+    for _ in range(lines):
+        cross = np.tensordot(a, sigma[zi, zj], axes=(1, 0))  # cov(new line, old state) [M, M, M]
+        new = np.empty_like(sigma)
+        new[1:, :, 1:, :] = sigma[:-1, :, :-1, :]
+        new[0, :, 1:, :] = cross[:, :-1, :]
+        new[1:, :, 0, :] = np.transpose(cross[:, :-1, :], (1, 2, 0))
+        new[0, :, 0, :] = a @ cross[:, zi, zj].T + bb
+        # Symmetrise: round-off in the one-sided cross block would otherwise grow by |A| ~ 3 per line.
+        sigma = 0.5 * (new + new.transpose(2, 3, 0, 1))
+    return exact, sigma
+
+
+def structure_from_covariance(cov, rows, cols, sep, axis):
+    """Mean of E[(phi(p + sep e_axis) - phi(p))^2] over the pixels p of rows x cols, from cov [M, M, M, M]."""
+    r, c = np.meshgrid(rows, cols, indexing="ij")
+    r2, c2 = (r + sep, c) if axis == 0 else (r, c + sep)
+    return np.mean(cov[r, c, r, c] + cov[r2, c2, r2, c2] - 2 * cov[r, c, r2, c2])
+
+
+def test_extrusion_keeps_von_karman_statistics_exactly():
+    # An 8 m pupil of 24 px (1/3 m): after 3 M lines the stored layer holds
+    # only extruded lines, in their stationary state (no sampling noise).
+    # Measured (and at 40 px of 20 cm): tilt -0.25 % (-0.34 %), piston-
+    # removed variance -0.05 % (-0.17 %), structure function within 0.65 %
+    # (0.53 %) at 1-20 px; a stencil without the far lines loses 1-1.2 % of
+    # tilt and is 2.6-4.4 % high at 10 px, one with a single full line loses 12 %.
+    n, dx = 24, 8.0 / 24
+    exact, sigma = extruded_stationary_covariance(n, dx, 3 * (n + 2))
+    mask, proj = tilt_projector(n, dx)
+    keep = mask.ravel()
+    m = keep.sum()
+    centre = np.eye(m) - 1.0 / m
+
+    def pupil(cov, col):
+        w = cov[:n, col:col + n, :n, col:col + n].reshape(n * n, n * n)[np.ix_(keep, keep)]
+        return np.trace(centre @ w @ centre) / m, np.trace(proj[1:] @ w @ proj[1:].T) / 2
+
+    var_exact, tilt_exact = pupil(exact, 0)
+    for col in (0, 1, 2):        # the window's columns in the 26-px line
+        var, tilt = pupil(sigma, col)
+        assert var / var_exact == pytest.approx(1.0, abs=0.005)
+        assert tilt / tilt_exact == pytest.approx(1.0, abs=0.01)
+    for sep in (1, 2, 5, 10, 20):
+        for axis in (0, 1):
+            rows, cols = (np.arange(n - sep), np.arange(1, n + 1)) if axis == 0 else (np.arange(n), np.arange(n + 2 - sep))
+            ratio = (structure_from_covariance(sigma, rows, cols, sep, axis)
+                     / structure_from_covariance(exact, rows, cols, sep, axis))
+            assert ratio == pytest.approx(1.0, abs=0.01)
+
+
 def test_schedule_r0_scales_variance():
     base = dict(n_pix=32, pixel_scale=DX, r0=R0, L0=L0, speeds=[7.5, 12.5, 15.0], directions_deg=[0, 45, 200],
-                fractions=[0.5, 0.17, 0.33], dt=0.002, steps=40, seed=5)
+                fractions=[0.5, 0.17, 0.33], dt=0.002, seed=5)
     r0_new = 0.3
     sched = FrozenFlowAtmosphere(**base, schedule=dict(at_step=10, r0=r0_new, wind_scale=None, ramp_steps=10))
     plain = FrozenFlowAtmosphere(**base)
@@ -313,10 +424,10 @@ def test_schedule_r0_scales_variance():
 
 def test_schedule_wind_scale_is_integrated():
     # 12.5 m/s * 2 ms / 5 cm = 0.5 px per frame, doubled from frame 10 on.
-    atm = single_layer(12.5, 0.0, steps=40, schedule=dict(at_step=10, wind_scale=2.0))
+    atm = single_layer(12.5, 0.0, schedule=dict(at_step=10, wind_scale=2.0))
     assert atm.params(9) == dict(r0=R0, wind_scale=1.0)
     assert atm.params(10) == dict(r0=R0, wind_scale=2.0)
-    phi = frames(atm, 40)  # the layer is long enough for the faster wind
+    phi = frames(atm, 40)
     # Position p(k) = 0.5 sum_{j<k} s(j) px: frames 8 -> 10 move 1 px (no jump
     # at the change), frames 10 -> 11 and 20 -> 21 move 1 px.
     for k0, k1 in [(8, 10), (10, 11), (20, 21)]:
@@ -325,15 +436,14 @@ def test_schedule_wind_scale_is_integrated():
 
 def test_paper_configuration_smoke():
     atm = FrozenFlowAtmosphere(160, DX, R0, L0, [7.5, 12.5, 15.0], [0.0, 0.0, 0.0], [0.5, 0.17, 0.33],
-                               0.002, 100, seed=0, dtype=torch.float32)
+                               0.002, seed=0, dtype=torch.float32)
     phi = atm.step()
     assert phi.shape == (160, 160) and phi.dtype == torch.float32 and atm.k == 1
-    assert all(layer_rows == 163 for layer_rows, _ in atm.layer_shapes)
-    assert atm.layer_shapes[2][1] == 160 + math.ceil(15 * 0.002 * 99 / DX) + 3
+    assert atm.size == 162
 
 
 GOOD = dict(n_pix=16, pixel_scale=DX, r0=R0, L0=L0, speeds=[7.5, 15.0], directions_deg=[0.0, 90.0],
-            fractions=[0.5, 0.5], dt=0.002, steps=10, seed=0)
+            fractions=[0.5, 0.5], dt=0.002, seed=0)
 
 
 @pytest.mark.parametrize("change,field", [
@@ -346,7 +456,7 @@ GOOD = dict(n_pix=16, pixel_scale=DX, r0=R0, L0=L0, speeds=[7.5, 15.0], directio
     (dict(fractions=[0.5, 0.49]), "fractions"),
     (dict(directions_deg=[0.0]), "directions_deg"),
     (dict(fractions=[1.0]), "fractions"),
-    (dict(steps=0), "steps"),
+    (dict(oversample=0.5), "oversample"),
     (dict(schedule=dict(at_step=2, r0=-1.0)), "r0"),
     (dict(schedule=dict(at_step=2, ramp_steps=-1)), "ramp_steps"),
     (dict(schedule=dict(at_step=2, wind_scale=-2.0)), "wind_scale"),
