@@ -105,7 +105,7 @@ def _build(cfg: RunConfig, steps: int | None) -> System:
     atmosphere = FrozenFlowAtmosphere(
         n_pix=geometry.n_pix, pixel_scale=geometry.pixel_scale, r0=a.r0, L0=a.L0, speeds=a.speeds,
         directions_deg=a.directions, fractions=a.fractions, dt=a.dt,
-        steps=max(cfg.sim.steps if steps is None else steps, 1), seed=cfg.sim.seed, device=device, dtype=dtype,
+        seed=cfg.sim.seed, device=device, dtype=dtype,
         schedule=None if a.change is None else a.change.as_schedule())
     return System(config=cfg, geometry=geometry, atmosphere=atmosphere,
                   wfs=ShackHartmann(geometry, device, dtype, cfg.sim.wfs_model), fried=FriedModel(geometry, device, dtype),
