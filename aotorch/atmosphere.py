@@ -404,26 +404,30 @@ def _stencil_flat_indices(stencil: np.ndarray, size: int) -> dict:
 
 def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float32,
                      oversample: float = _OVERSAMPLE, transients: bool = True) -> int:
-    r"""Bytes that a :class:`FrozenFlowAtmosphere` allocates, whatever its run length.
+    r"""Bytes that a :class:`FrozenFlowAtmosphere` allocates, whatever the number of frames.
 
     .. math::
-        \mathrm{bytes} = \underbrace{4 M^2 L\,e}_{\text{layers}}
-            + \underbrace{M (s + M)\,e + 8 \cdot 4 s}_{\text{[A B], stencils}}
-            + \mathrm{transients}
+        \underbrace{L (4 M^2 + n_b M)\,e}_{\text{layers}}
+        + \underbrace{(M s + M^2)\,e + 4 \cdot 8 s}_{A,\ B,\ \text{stencils}}
+        + \underbrace{8 (M s + M^2)}_{\text{cached float64 } A, B}
+        + \max(\text{build}) + \text{frame}
 
-    with M the stored side, s the stencil size, L = ``n_layers`` and e the
-    element size of ``dtype``.  The transients are the largest of the build
-    (float64 CPU: the covariance blocks and stencil lookups of the
-    extrusion matrices, or one layer's initial FFT screen on its
-    ``fft_size(2 M)`` grid) plus those of a frame.
+    with M the stored side, s the stencil size, L = ``n_layers``, n_b =
+    ``_NOISE_BLOCK`` and e the element size of ``dtype``.  The first two
+    terms are the tensors the atmosphere keeps on its device; the others
+    (``transients=True``) are host or passing: the float64 CPU copies of A
+    and B that the operator cache keeps, the larger of the two build peaks
+    (float64, CPU: the covariance lookups and factors of the extrusion
+    matrices, or the FFT generator of the initial screens on its
+    ``fft_size(2 M)`` grid), and a frame's temporaries.
 
     Args:
         n_pix: pupil pixels per side.
         n_layers: number of layers.
         dtype: of the layers.
         oversample: as for :class:`FrozenFlowAtmosphere`.
-        transients: include the transients (False: only the tensors the
-            atmosphere keeps).
+        transients: include the host and passing bytes (False: only the
+            tensors kept on the device).
 
     Returns:
         Estimated bytes, int.
@@ -432,16 +436,19 @@ def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float
     n_layers = _require_int("n_layers", n_layers, 1)
     e = torch.empty(0, dtype=dtype).element_size()
     s = len(_extrusion_stencil(size))
-    kept = 4 * size * size * n_layers * e + size * (s + size) * e + 8 * 4 * s
+    kept = n_layers * (4 * size + _NOISE_BLOCK) * size * e + (size * s + size * size) * e + 4 * 8 * s
     if not transients:
         return kept
-    # cov(stencil, stencil): two int64 index arrays and the float64 result, plus its Cholesky factor.
-    operators = 8 * (4 * s * s + 3 * size * s + 3 * size * size)
+    cached = 8 * (size * s + size * size)
+    # Three int64 index planes and the float64 lookup over (s + M)^2 pairs, then the factors.
+    operators = 8 * (4 * (s + size) ** 2 + s * s + 3 * s * size + 3 * size * size)
     grid = fft_size(2 * size)
-    # Two float64 noise planes, the complex128 field and its FFT output, the float64 result.
-    initial = 8 * grid * grid * (2 + 2 * 2 + 1)
-    frame = e * (n_pix * n_pix * 3 + n_layers * (2 * s + 2 * size))
-    return kept + max(operators, initial) + frame
+    pairs = (n_layers + 1) // 2
+    batch = min(max(1, _BATCH_ELEMENTS // (grid * grid)), pairs)
+    # Spectrum and amplitudes, the float64 output, per batch two float64 noise planes and three complex128 ones.
+    initial = 8 * grid * grid * (4 + 2 * pairs + batch * (2 + 3 * 2))
+    frame = e * (3 * n_pix * n_pix + n_pix + s + 2 * size + _NOISE_BLOCK * size)
+    return kept + cached + max(operators, initial) + frame
 
 
 class _StreamedLayer:

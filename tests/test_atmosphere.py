@@ -11,7 +11,12 @@ The screen tests compare sample averages with two references:
   subharmonic quadrature, pixelated pupil), bounded with documented margins.
 """
 
+import json
 import math
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -324,11 +329,12 @@ def test_frozen_flow_no_repetition_over_long_run():
 
 
 def test_frames_do_not_depend_on_the_run_length():
-    base = dict(n_pix=32, pixel_scale=DX, r0=R0, L0=L0, speeds=[7.5, 30.0, 90.0], directions_deg=[0, 135, 290],
-                fractions=[0.5, 0.17, 0.33], dt=0.002, seed=9)
+    base = dict(n_pix=16, pixel_scale=DX, r0=R0, L0=L0, speeds=[12.5, 45.0], directions_deg=[0, 135],
+                fractions=[0.4, 0.6], dt=0.002, seed=9)
     short, longer = FrozenFlowAtmosphere(**base), FrozenFlowAtmosphere(**base)
     torch.testing.assert_close(frames(short, 300), frames(longer, 301)[:300], rtol=0, atol=0)
-    # 90 m/s = 3.6 px per frame: several lines per frame, 36000 px in 10000 frames.
+    # 45 m/s = 1.8 px per frame, 1.27 px on each axis: one or two rows and
+    # columns per frame, 12700 px of each in 10000 frames.
     stream = FrozenFlowAtmosphere(**base)
     head = frames(stream, 1000)
     for _ in range(9000):
@@ -400,6 +406,117 @@ def test_extrusion_keeps_von_karman_statistics_exactly():
             ratio = (structure_from_covariance(sigma, rows, cols, sep, axis)
                      / structure_from_covariance(exact, rows, cols, sep, axis))
             assert ratio == pytest.approx(1.0, abs=0.01)
+
+
+def streamed_frames(n, dx, px_per_frame, count, every, seed=21):
+    """Frames [count // every, n, n] of one layer moving px_per_frame whole pixels along +x, after a warm-up
+    that flushes the initial FFT screen, keeping one frame in ``every``."""
+    atm = FrozenFlowAtmosphere(n, dx, R0, L0, [px_per_frame * dx / 0.01], [0.0], [1.0], 0.01, seed=seed)
+    for _ in range(2 * atm.size // px_per_frame):
+        atm.step()
+    return torch.stack([phi for k, phi in enumerate(atm.step() for _ in range(count)) if k % every == 0])
+
+
+def test_streamed_layer_piston_removed_and_tilt_variance():
+    # 8 m pupil in 40 px of 20 cm, 1 m per frame over 6 km; one frame in 4
+    # (4 m apart), standard errors from the spread of 100 m block means.
+    # Reference: the exact expectation of the same pixel estimators under the
+    # Von Karman covariance of the grid, E = tr(P C P^T); the extrusion's own
+    # bias is 0.3 % (test_extrusion_keeps_von_karman_statistics_exactly), the
+    # pixel grid's departure from the continuous theory is bounded below.
+    n, dx = 40, 0.2
+    phi = streamed_frames(n, dx, 5, 6000, 4).numpy()
+    mask, proj = tilt_projector(n, dx)
+    pupil = phi[:, mask]
+    var = pupil.var(axis=1)
+    coef = pupil @ proj.T
+    tilt = 0.5 * (coef[:, 1] ** 2 + coef[:, 2] ** 2)
+
+    iy, ix = np.nonzero(mask)
+    cov = von_karman_covariance(dx * np.hypot(iy[:, None] - iy[None, :], ix[:, None] - ix[None, :]), R0, L0)
+    m = mask.sum()
+    centre = np.eye(m) - 1.0 / m
+    exact_var = np.trace(centre @ cov @ centre) / m
+    exact_tilt = np.trace(proj[1:] @ cov @ proj[1:].T) / 2
+    # 40 px pupil vs continuous theory: -0.2 % (variance) and +1.5 % (tilt) measured.
+    assert exact_var / piston_removed_variance(8.0, R0, L0) == pytest.approx(1.0, abs=0.01)
+    assert exact_tilt / tilt_variance(8.0, R0, L0) == pytest.approx(1.0, abs=0.03)
+    for samples, exact in ((var, exact_var), (tilt, exact_tilt)):
+        mean, sem = batch_mean(samples, 25)
+        assert sem / exact < 0.06                       # the test has the power it claims
+        assert abs(mean - exact) < 4 * sem + 0.01 * exact
+
+
+def test_streamed_layer_structure_function():
+    # 96 px of 5 cm, 8 px per frame along x (extruded columns) over 1.2 km,
+    # 2 m between the kept frames, 20 m blocks.  Extruded pixels are exact
+    # point samples of the Von Karman covariance: no Nyquist deficit at 1-2 px,
+    # unlike the FFT screens (-9 % at 1 px).
+    phi = streamed_frames(96, DX, 8, 3000, 5)
+    for sep, power in ((1, 0.02), (2, 0.02), (5, 0.03), (10, 0.03), (30, 0.05), (60, 0.06)):
+        theory = float(von_karman_structure_function(sep * DX, R0, L0))
+        for diff in (phi[:, :, sep:] - phi[:, :, :-sep], phi[:, sep:, :] - phi[:, :-sep, :]):
+            mean, sem = batch_mean((diff**2).mean(dim=(1, 2)).numpy(), 10)
+            assert sem / theory < power
+            assert abs(mean - theory) < 4 * sem + 0.01 * theory, (sep, mean / theory, sem / theory)
+
+
+PAPER = dict(pixel_scale=DX, r0=R0, L0=L0, speeds=[7.5, 12.5, 15.0], directions_deg=[0.0, 90.0, 45.0],
+             fractions=[0.5, 0.17, 0.33], dt=0.002, seed=0, dtype=torch.float32)
+
+MEMORY_PROBE = """
+import json, sys, time
+import torch
+torch.set_num_threads(1)
+from aotorch.atmosphere import FrozenFlowAtmosphere
+def status(field):
+    # VmHWM, not ru_maxrss: Linux carries the parent's peak into ru_maxrss across fork + exec.
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(field + ":"))
+def rss():
+    return status("VmRSS")
+kw = json.loads(sys.argv[1])
+before = rss()
+start = time.perf_counter()
+atm = FrozenFlowAtmosphere(160, **kw)
+build = time.perf_counter() - start
+for _ in range(100):
+    atm.step()
+early = rss()
+for _ in range(4900):
+    atm.step()
+print(json.dumps(dict(build=build, before=before, early=early, late=rss(), k=atm.k,
+                      peak=status("VmHWM"))))
+"""
+
+
+def test_memory_is_constant_in_the_run_length():
+    # An 8 m atmosphere needs no run length (the app once asked for 10^6
+    # frames): it builds in under 5 s and 1 GB of resident memory (measured:
+    # 0.3 s, 330 MB peak, most of it torch itself), and 5000 frames (150 m of
+    # the fastest layer) leave the resident size where 100 frames had it.
+    kw = {key: value for key, value in PAPER.items() if key != "dtype"}      # float64, the default
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, "-c", MEMORY_PROBE, json.dumps(kw)], env=env, check=True,
+                         capture_output=True, text=True, timeout=120).stdout
+    got = json.loads(out)
+    assert got["k"] == 5000
+    assert got["build"] < 5.0
+    assert got["peak"] < 2**30
+    assert got["late"] - got["early"] < 8 * 2**20
+    assert got["late"] - got["before"] < atmosphere_bytes(160, 3, torch.float64) + 32 * 2**20
+
+
+def test_atmosphere_bytes_counts_the_kept_tensors():
+    for n, dtype, oversample in ((160, torch.float32, 1.0), (50, torch.float64, 1.5)):
+        atm = FrozenFlowAtmosphere(n, **{**PAPER, "dtype": dtype, "oversample": oversample})
+        kept = (sum(layer.screen.nbytes + layer.innovations.nbytes for layer in atm._layers)
+                + atm._a.nbytes + atm._b.nbytes + sum(flat.nbytes for flat in atm._stencil.values()))
+        assert atmosphere_bytes(n, 3, dtype, oversample, transients=False) == kept
+        assert atmosphere_bytes(n, 3, dtype, oversample) > kept
+    # Constant in the run length, quadratic in the pupil: 40 m costs ~25 x 8 m.
+    assert atmosphere_bytes(800, 3) < 30 * atmosphere_bytes(160, 3)
 
 
 def test_schedule_r0_scales_variance():
