@@ -476,6 +476,7 @@ def status(field):
 def rss():
     return status("VmRSS")
 kw = json.loads(sys.argv[1])
+kw["dtype"] = getattr(torch, kw["dtype"])
 before = rss()
 start = time.perf_counter()
 atm = FrozenFlowAtmosphere(160, **kw)
@@ -495,7 +496,7 @@ def test_memory_is_constant_in_the_run_length():
     # frames): it builds in under 5 s and 1 GB of resident memory (measured:
     # 0.3 s, 330 MB peak, most of it torch itself), and 5000 frames (150 m of
     # the fastest layer) leave the resident size where 100 frames had it.
-    kw = {key: value for key, value in PAPER.items() if key != "dtype"}      # float64, the default
+    kw = {**PAPER, "dtype": "float32"}
     env = {**os.environ, "OMP_NUM_THREADS": "1",
            "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])}
     out = subprocess.run([sys.executable, "-c", MEMORY_PROBE, json.dumps(kw)], env=env, check=True,
@@ -505,7 +506,7 @@ def test_memory_is_constant_in_the_run_length():
     assert got["build"] < 5.0
     assert got["peak"] < 2**30
     assert got["late"] - got["early"] < 8 * 2**20
-    assert got["late"] - got["before"] < atmosphere_bytes(160, 3, torch.float64) + 32 * 2**20
+    assert got["late"] - got["before"] < atmosphere_bytes(160, 3, torch.float32) + 32 * 2**20
 
 
 def test_atmosphere_bytes_counts_the_kept_tensors():
