@@ -462,7 +462,7 @@ class _StreamedLayer:
     the back line to make room for a new front line only moves a ring offset.
 
     The innovations B b of the next ``_NOISE_BLOCK`` lines are drawn in one
-    product, from the layer's own generator.
+    product, from the layer's own CPU generator.
     """
 
     def __init__(self, initial: torch.Tensor, base, toward, noise: torch.Generator):
@@ -488,8 +488,10 @@ class _StreamedLayer:
             stencil: flat offsets [s] of Z from logical pixel (0, 0) for this axis and sign.
         """
         if self.used == _NOISE_BLOCK:
-            white = torch.randn(_NOISE_BLOCK, self.size, generator=self.noise, device=self.screen.device,
-                                dtype=self.screen.dtype)
+            # Drawn on the CPU in float64, so that every device extrudes the same lines (to rounding);
+            # the copy is queued without waiting for the device.
+            white = torch.randn(_NOISE_BLOCK, self.size, generator=self.noise, dtype=torch.float64)
+            white = white.to(device=self.screen.device, dtype=self.screen.dtype, non_blocking=True)
             torch.mm(white, b.T, out=self.innovations)
             self.used = 0
         size = self.size
@@ -561,9 +563,10 @@ class FrozenFlowAtmosphere:
     :math:`r_{0,s}^{-5/6}`: they are computed once per configuration in
     float64 on the CPU and serve every layer, both axes and both signs of
     motion (the stencil is mirrored or transposed instead).  Each layer draws
-    its line noise b from its own generator on ``device`` seeded from
-    (seed, layer), ``_NOISE_BLOCK`` lines at a time: frame k depends on the
-    seed and the device only, never on how many frames are asked for.
+    its line noise b from its own CPU generator seeded from (seed, layer), in
+    float64, ``_NOISE_BLOCK`` lines at a time: frame k depends on the seed
+    only (every device gives the same frames to rounding), never on how many
+    frames are asked for.
 
     Non-stationary schedule (``schedule=None`` for stationary turbulence):
     a dict with keys
@@ -673,7 +676,7 @@ class FrozenFlowAtmosphere:
         self._build_layers()
 
     def _build_layers(self) -> None:
-        """Initial state: frame 0, the initial screens drawn from ``seed``, line noise from (seed, layer)."""
+        """Initial state: frame 0, the initial screens drawn from ``seed``, the line noise from (seed, layer)."""
         n, size = self.n_pix, self.size
         grid = fft_size(2 * size)
         initial = _von_karman_rect_screens(len(self._velocity), grid, grid, self.pixel_scale, self._r0, self.L0,
@@ -684,7 +687,7 @@ class FrozenFlowAtmosphere:
             toward = [-int(np.sign(c)) for c in velocity]
             base = [0 if t < 0 else n + 1 - size if t > 0 else -((size - n - 1) // 2) for t in toward]
             noise_seed = int(np.random.SeedSequence([self.seed, l]).generate_state(1)[0])
-            noise = torch.Generator(device=self.device).manual_seed(noise_seed)
+            noise = torch.Generator().manual_seed(noise_seed)
             screen = initial[l, :size, :size].to(device=self.device, dtype=self.dtype)
             self._layers.append(_StreamedLayer(screen, base, toward, noise))
         self._path = 0.0

@@ -402,7 +402,7 @@ def test_extrusion_keeps_von_karman_statistics_exactly():
         assert tilt / tilt_exact == pytest.approx(1.0, abs=0.01)
     for sep in (1, 2, 5, 10, 20):
         for axis in (0, 1):
-            rows, cols = (np.arange(n - sep), np.arange(1, n + 1)) if axis == 0 else (np.arange(n), np.arange(n + 2 - sep))
+            rows, cols = np.arange(n - sep if axis == 0 else n), np.arange(1, n + 1) if axis == 0 else np.arange(n + 2 - sep)
             ratio = (structure_from_covariance(sigma, rows, cols, sep, axis)
                      / structure_from_covariance(exact, rows, cols, sep, axis))
             assert ratio == pytest.approx(1.0, abs=0.01)
