@@ -261,8 +261,9 @@ def etkf_weights(
         W = sqrt(k) S,    w = S S^T C (y - ym).
 
     Without a warm start S = A^-1/2 and W is the symmetric root (the eigh result, to the
-    tolerance); the iteration is scaled by the known lambda_min(A) = k / rho.  With ``warm_start`` = W_prev (the W this function returned for the previous
-    frame, any solver) the iteration starts from X0 = P W_prev P / sqrt(k) + sqrt(rho / k) 1 1^T / m,
+    tolerance); the iteration is scaled by the known lambda_min(A) = k / rho.  With
+    ``warm_start`` = W_prev (the W this function returned for the previous frame, any solver)
+    the iteration starts from X0 = P W_prev P / sqrt(k) + sqrt(rho / k) 1 1^T / m,
     P = I - 1 1^T / m: X0 and X0^T map 1 to sqrt(rho / k) 1 like A^-1/2, hence
     S = X0 (X0^T A X0)^-1/2 does too and W 1 = sqrt(rho) 1 whatever the warm start holds.  That
     S is a valid root but not the symmetric one: its orthogonal factor follows the warm start.

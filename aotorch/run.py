@@ -59,8 +59,8 @@ def build_system(run: RunConfig) -> System:
                                                 "wind_scale": change.wind_scale, "ramp_steps": change.ramp_steps}
         atmosphere = FrozenFlowAtmosphere(
             n_pix=geometry.n_pix, pixel_scale=geometry.pixel_scale, r0=a.r0, L0=a.L0, speeds=a.speeds,
-            directions_deg=a.directions, fractions=a.fractions, dt=a.dt, steps=max(run.sim.steps, 1),
-            seed=run.sim.seed, device=device, dtype=dtype, schedule=schedule)
+            directions_deg=a.directions, fractions=a.fractions, dt=a.dt, seed=run.sim.seed, device=device,
+            dtype=dtype, schedule=schedule)
     with arguments_of("sim", run.sim, {"directory": "cache_dir"}):
         cache = Cache(run.sim.cache_dir)
     with arguments_of("dm", run.dm, {"dm_fit": "fit"}):

@@ -5,7 +5,6 @@ import pytest
 import scipy.linalg
 import torch
 
-import aotorch.linalg
 from aotorch.linalg import (
     SOLVERS,
     RiccatiError,
@@ -313,7 +312,8 @@ def test_newton_schulz_any_warm_start_preserves_the_mean():
     w, W = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz", warm_start=warm)
     ones = torch.ones(4, 8, 1, dtype=torch.float64)
     torch.testing.assert_close(W @ ones, np.sqrt(1.3) * ones, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose((W @ W.mT).numpy(), 7 * np.linalg.inv(_precision(HXf, r_inv, 1.3)), rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose((W @ W.mT).numpy(), 7 * np.linalg.inv(_precision(HXf, r_inv, 1.3)),
+                               rtol=1e-11, atol=1e-12)
 
 
 def test_newton_schulz_warm_started_frames_stay_exact():

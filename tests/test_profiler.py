@@ -9,7 +9,6 @@ import sys
 
 import numpy as np
 import pytest
-import scipy.linalg
 import torch
 
 from aotorch.atmosphere import FrozenFlowAtmosphere, von_karman_covariance
