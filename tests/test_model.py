@@ -199,15 +199,16 @@ def test_bad_model_values_name_the_field(tmp_path, override, field):
 
 @pytest.mark.parametrize("direction", [0.0, 90.0])
 def test_increment_axis_is_that_of_the_simulated_flow(tmp_path, direction):
-    """One layer at 15 m/s through the real FrozenFlowAtmosphere (600 frames at 8 m): the correlation of the
-    20-frame increments between neighbouring actuators along and across the wind is the model's (within 0.1;
-    measured 0.03-0.07 above it, the simulator's sub-pixel smoothing),
-    and far from the model with the axes swapped (along 0.42 vs across 0.68)."""
-    system, _ = _law(tmp_path, "none", "sim.steps=600", "atmosphere.speeds=[15.0]",
+    """One layer at 15 m/s through the real FrozenFlowAtmosphere (2400 frames at 8 m, 72 m of flow: 600 frames
+    are one realisation of two pupil crossings, too few for a 0.1 margin): the correlation of the 20-frame
+    increments between neighbouring actuators along and across the wind is the model's (within 0.1; measured
+    0.37 / 0.65 against 0.42 / 0.68), and far from the model with the axes swapped."""
+    frames = 2400
+    system, _ = _law(tmp_path, "none", f"sim.steps={frames}", "atmosphere.speeds=[15.0]",
                      f"atmosphere.directions=[{direction}]", "atmosphere.fractions=[1.0]", telescope=())
     g = system.plant.geometry
     wfs = system.plant.wfs
-    phase = torch.stack([wfs.actuator_phase(system.atmosphere.step()) for _ in range(600)]).double().numpy()
+    phase = torch.stack([wfs.actuator_phase(system.atmosphere.step()) for _ in range(frames)]).double().numpy()
     inc = phase[20:] - phase[:-20]
     grid = g.actuator_index_grid
 
