@@ -147,6 +147,8 @@ class SimConfig:
     divergence_windows: int = bounded(3, 0, 10**6, doc="stop when the residual exceeds the open-loop turbulence in "
                                                         "this many consecutive log windows (0: only on blow-up)")
     cache_dir: Optional[str] = described("runs/cache", doc="offline results (DM fit, Riccati gains); null: none")
+    max_memory_gb: Optional[float] = bounded(None, 0, 1e6, lo_open=True,
+                                             doc="refuse runs estimated above this (null: 80 % of the available)")
 
     def check(self, run) -> list[tuple[str, str]]:
         out = []
@@ -180,11 +182,26 @@ class RunConfig:
     controller: Any = MISSING
 
     def check(self, run) -> list[tuple[str, str]]:
+        out = []
         change = self.atmosphere.change
         if change is not None and self.sim.steps and change.at_step >= self.sim.steps:
-            return [("atmosphere.change.at_step", f"must be smaller than sim.steps ({self.sim.steps}), "
-                                                  f"got {change.at_step}")]
-        return []
+            out.append(("atmosphere.change.at_step", f"must be smaller than sim.steps ({self.sim.steps}), "
+                                                     f"got {change.at_step}"))
+        # frozen flow is sampled at the frame rate: a layer crossing more than a subaperture per frame is a unit
+        # mistake (mm/s for m/s, kHz for Hz), and would need screens of absurd size
+        atm, pitch = self.atmosphere, self.telescope.diameter / self.telescope.n_subaps
+        wind = max(atm.speeds, default=0.0) * max(1.0, change.wind_scale or 1.0 if change else 1.0)
+        if wind * atm.dt > pitch:
+            move = f"a layer at {wind:g} m/s moves {wind * atm.dt:.3g} m per {atm.frequency:g} Hz frame, more than a " \
+                   f"subaperture ({pitch:.3g} m)"
+            if atm.frequency < 50:
+                out.append(("atmosphere.frequency", f"{move}: the frame rate is in Hz (AO loops run at 100-5000 Hz)"))
+            elif max(atm.speeds) > 60:
+                out.append(("atmosphere.speeds", f"{move}: speeds are in m/s (turbulent layers move at 0-60 m/s)"))
+            else:
+                out.append(("telescope.n_subaps", f"{move}: use fewer, larger subapertures (telescope.diameter / "
+                                                  f"n_subaps >= {wind * atm.dt:.3g} m) or a higher frame rate"))
+        return out
 
 
 def field_help(law: str) -> str:

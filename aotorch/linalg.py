@@ -339,25 +339,49 @@ def etkf_weights(
     if validate and not bool((r_inv >= 0).all()):
         raise ValueError("r_inv must be non-negative (0 marks an ignored row)")
 
+    A, Cd = ensemble_gram(HXf, y, r_inv, prior if prior is not None else (m - 1) / rho)
+    return square_root(A, Cd, prior if prior is not None else (m - 1) / rho, solver=solver, warm_start=warm_start,
+                       tol=tol, max_iter=max_iter, workers=workers)
+
+
+def ensemble_gram(HXf: torch.Tensor, y: torch.Tensor, r_inv: torch.Tensor,
+                  prior: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ensemble-space precision and right-hand side of :func:`etkf_weights` (no checks):
+
+        A = prior I + C Y'   [..., m, m],   Cd = C (y - ym)   [..., m, 1],   C = Y'^T R^-1,
+
+    prior = (m - 1) / rho, a float or a batch-shaped tensor; rows with r_inv = 0 are masked out of Y' and y.
+    """
     observed = r_inv > 0
     ym = HXf.mean(dim=-1)
     # Masking (rather than relying on 0 * value) keeps non-finite padding out.
     Yp = torch.where(observed[..., None], HXf - ym[..., None], 0.0)
     innovation = torch.where(observed, y - ym, 0.0)
     C = Yp.mT * r_inv[..., None, :]
+    eye = torch.eye(HXf.shape[-1], dtype=HXf.dtype, device=HXf.device)
+    scale = prior if isinstance(prior, float) else prior[..., None, None]
+    return C @ Yp + scale * eye, C @ innovation[..., None]
 
-    k = m - 1
-    eye = torch.eye(m, dtype=HXf.dtype, device=HXf.device)
-    A = C @ Yp + (prior if prior is not None else (k / rho)[..., None, None]) * eye
-    Cd = C @ innovation[..., None]
+
+def square_root(A: torch.Tensor, Cd: torch.Tensor, prior: float | torch.Tensor, *, solver: str = "eigh",
+                warm_start: torch.Tensor | None = None, tol: float | None = None, max_iter: int = 30,
+                workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(w [..., m], W [..., m, m]) of :func:`etkf_weights` from its Gram stage (A, Cd) and prior = (m - 1) / rho,
+    by ``solver`` (no checks)."""
+    k = A.shape[-1] - 1
     if solver == "eigh":
         w, W = _eigh_weights(A, Cd, k, workers)
     elif solver == "cholesky":
         w, W = _cholesky_weights(A, Cd, k)
     else:
-        w, W = _newton_schulz_weights(A, Cd, k, prior if prior is not None else k / rho, warm_start, tol,
-                                      max_iter, workers)
+        w, W = _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers)
     return w[..., 0], W
+
+
+def apply_transform(Xf: torch.Tensor, w: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """Xa = xm + X' (w 1^T + W) for Xf [..., n, m], w [..., m], W [..., m, m] (no checks)."""
+    xm = Xf.mean(dim=-1, keepdim=True)
+    return xm + (Xf - xm) @ (w[..., :, None] + W)
 
 
 def _eigh_weights(A, Cd, k, workers):
@@ -465,8 +489,7 @@ def etkf_analysis(
     w, W = etkf_weights(HXf, y, r_inv, inflation, validate, solver=solver, warm_start=warm_start,
                         tol=tol, max_iter=max_iter, workers=workers)
     _batch_shape([("HXf, y, r_inv, inflation", W.shape[:-2]), ("Xf", Xf.shape[:-2])])
-    xm = Xf.mean(dim=-1, keepdim=True)
-    Xa = xm + (Xf - xm) @ (w[..., :, None] + W)
+    Xa = apply_transform(Xf, w, W)
     return (Xa, W) if return_transform else Xa
 
 

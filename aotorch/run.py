@@ -21,6 +21,7 @@ from .dm import DeformableMirror
 from .geometry import build_geometry
 from .logger import RunLogger
 from .loop import run_loop
+from .memory import check_memory
 from .metrics import coherent_energy
 from .schema import ConfigError
 from .system import Plant, System
@@ -51,6 +52,7 @@ def build_system(run: RunConfig) -> System:
     """The plant and atmosphere of a validated run config, on ``sim.device`` in ``sim.dtype``."""
     device, dtype = run.sim.torch_device, run.sim.torch_dtype
     t, a = run.telescope, run.atmosphere
+    check_memory(run, run.sim.max_memory_gb)
     with arguments_of("telescope", t):
         geometry = build_geometry(t.diameter, t.n_subaps, t.pixels_per_subap, t.transmission_threshold)
     with arguments_of("atmosphere", a, {"directions_deg": "directions", "dt": "frequency"}):
@@ -99,7 +101,8 @@ def setup_id(run: RunConfig) -> str:
     cfg = plain(run)
     for group in ("controller", "model"):
         cfg.pop(group)
-    for key in ("progress", "log_interval", "image_interval", "cache_dir", "device", "divergence_windows"):
+    for key in ("progress", "log_interval", "image_interval", "cache_dir", "device", "divergence_windows",
+                "max_memory_gb"):
         cfg["sim"].pop(key)
     return fingerprint(cfg)[:16]
 

@@ -717,7 +717,7 @@ def test_ensemble_spread_is_consistent_with_its_error(lg_run):
 @pytest.mark.parametrize("name", ["etkf", "letkf"])
 def test_no_noise_localisation_diverges_with_a_logger(configs, name):
     ctrl = make(configs, name, SYS_8M, members=16, noise_localisation=False)
-    with pytest.raises(DivergenceError, match=r"divergence_ratio|non-finite"):
+    with pytest.raises(DivergenceError, match=r"divergence_ratio|non-finite|diverged"):
         run_loop(configs.system_of(ctrl), ctrl, 300, seed=0, log_interval=20, logger=_Log())
     assert ctrl.k <= 300
 
@@ -726,7 +726,7 @@ def test_no_noise_localisation_diverges_without_a_logger(configs):
     """The ETKF documents its divergence checks as done at each log interval of the loop; run_loop without a
     logger must stop this diverging filter too (its residual reaches ~1e32 rad^2 by frame 400, still finite)."""
     ctrl = make(configs, "etkf", SYS_8M, members=16, noise_localisation=False)
-    with pytest.raises(DivergenceError, match=r"divergence_ratio|non-finite"):
+    with pytest.raises(DivergenceError, match=r"divergence_ratio|non-finite|diverged"):
         run_loop(configs.system_of(ctrl), ctrl, 300, seed=0, log_interval=20)
 
 

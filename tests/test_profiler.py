@@ -24,10 +24,10 @@ SEEDS = (0, 1, 2, 3, 4)
 
 def atmosphere(geometry, r0: float, wind_scale: float, frames: int, seed: int,
                schedule: dict | None = None) -> FrozenFlowAtmosphere:
-    """The simulator's atmosphere for ``frames`` frames, all layers ``wind_scale`` times the configured speeds
-    (the one place that builds it)."""
+    """The simulator's atmosphere, all layers ``wind_scale`` times the configured speeds (the one place that builds
+    it; the stream has no length, ``frames`` is what the caller will read)."""
     return FrozenFlowAtmosphere(geometry.n_pix, geometry.pixel_scale, r0, L0, [wind_scale * v for v in SPEEDS],
-                                DIRECTIONS, FRACTIONS, DT, frames, seed, schedule=schedule)
+                                DIRECTIONS, FRACTIONS, DT, seed, schedule=schedule)
 
 
 def open_loop_slopes(geometry, r0: float = R0, wind_scale: float = 1.0, frames: int = FRAMES,

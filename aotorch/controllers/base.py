@@ -8,6 +8,7 @@ import torch
 
 from ..schema import bounded
 from ..system import Plant
+from ..timing import no_stages
 
 
 class DivergenceError(RuntimeError):
@@ -28,6 +29,7 @@ class Controller:
     name = "base"
     needs_model = False
     divergence_hint = "check the law's settings"      # what to change when the loop diverges (DivergenceWatch)
+    stage = staticmethod(no_stages)                    # ``with self.stage(name)``: aotorch.timing.Stages times it
 
     def __init__(self, plant: Plant, cfg: Any, *, model=None, seed: int = 0):
         self.plant = plant

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..linalg import etkf_analysis
-from ..schema import bounded, described
+from ..linalg import SOLVERS, apply_transform, ensemble_gram, square_root
+from ..schema import bounded, described, one_of
 from .base import Controller, DivergenceError, KalmanTypeConfig, PseudoOpenLoop
 
 
@@ -23,6 +23,7 @@ class EnsembleConfig(KalmanTypeConfig):
                                       doc="stop if innovations exceed this multiple of the ensemble's own prediction")
     noise_localisation: bool = described(True, doc="keep the driving noise V_{k-1}, independent of y_k, out of "
                                                    "the transform (see ETKF)")
+    solver: str = one_of("eigh", SOLVERS, doc="square root of the ensemble transform (aotorch.linalg.etkf_weights)")
 
 
 @dataclass
@@ -102,7 +103,7 @@ class ETKF(Controller):
         self.pol.reset()
         self.spread0 = float(self.forecast.X[: self.n_act].std(dim=1).mean())
         self.k = 0
-        self.innovation_ratio = torch.ones((), device=self.forecast.X.device, dtype=self.forecast.X.dtype)
+        self._innovation = None             # (y_pol, HX) of the last analysis, for scalars()
 
     def initial_offset(self) -> torch.Tensor | None:
         """The command-only offset of the first forecast (None: the law applies none)."""
@@ -110,9 +111,11 @@ class ETKF(Controller):
 
     def forecast_from(self, phi: torch.Tensor, offset: torch.Tensor | None = None) -> Forecast:
         """x_{k+1|k} = [a phi_k + V_k; phi_k] for the analysed phi_k [n_act, m], V_k ~ N(0, Q)."""
-        V = self.model.sample_driving(self.m, self.generator)
-        a = self.model.a
-        return Forecast(torch.cat([a * phi + V, phi], dim=0), V, a, offset)
+        with self.stage("draw"):
+            V = self.model.sample_driving(self.m, self.generator)
+        with self.stage("forecast"):
+            a = self.model.a
+            return Forecast(torch.cat([a * phi + V, phi], dim=0), V, a, offset)
 
     def analysis(self, f: Forecast, HX: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """phi_k^a [n_act, m] of the forecast ``f`` given HX [p, m], y_pol [p] (see noise localisation above), and
@@ -122,24 +125,39 @@ class ETKF(Controller):
             rows, offset = self.transform(f.X, HX, y, f.a)
             return rows[:n], offset
         prev, offset = self.transform(f.X[n:], HX, y, f.a)
-        return f.a * prev + f.V, offset
+        with self.stage("forecast"):
+            return f.a * prev + f.V, offset
 
     def transform(self, rows: torch.Tensor, HX: torch.Tensor, y: torch.Tensor,
                   a: float) -> tuple[torch.Tensor, torch.Tensor | None]:
         """ETKF transform of ``rows`` [r, m] (x, or its observed block phi_{k-1}) with HX [p, m], y [p];
         ``a``: the forecast's AR1 coefficient. Returns (analysed rows [r, m], None)."""
-        return etkf_analysis(rows, HX, y, self.r_inv, self.cfg.inflation, validate=False), None
+        return self.local_analysis(rows, HX, y, self.r_inv), None
+
+    def local_analysis(self, Xf: torch.Tensor, HXf: torch.Tensor, y: torch.Tensor,
+                       r_inv: torch.Tensor) -> torch.Tensor:
+        """:func:`aotorch.linalg.etkf_analysis` of [..., r, m] rows, by its three stages (gram, square root,
+        transform) so that each can be timed."""
+        prior = (HXf.shape[-1] - 1) / self.cfg.inflation
+        with self.stage("gram"):
+            A, Cd = ensemble_gram(HXf, y, r_inv, prior)
+        with self.stage("sqrt"):
+            w, W = square_root(A, Cd, prior, solver=self.cfg.solver)
+        with self.stage("transform"):
+            return apply_transform(Xf, w, W)
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act
-        y_pol = self.pol(y)
+        with self.stage("pol"):
+            y_pol = self.pol(y)
         f = self.forecast
-        HX = self.plant.fried.apply(f.X[n:])
-        innovation = y_pol - HX.mean(dim=1)
-        self.innovation_ratio = (innovation.square().mean() / (HX.var(dim=1).mean() + self.r_var)).sqrt()
+        with self.stage("fried"):
+            HX = self.plant.fried.apply(f.X[n:])
+        self._innovation = (y_pol, HX)
         phi_a, offset = self.analysis(f, HX, y_pol)
         self.forecast = self.forecast_from(phi_a, offset)
-        u = self.plant.fit_matrix @ self.prediction()
+        with self.stage("fit"):
+            u = self.plant.fit_matrix @ self.prediction()
         self.pol.push(u)
         self.k += 1
         return u
@@ -149,6 +167,15 @@ class ETKF(Controller):
         f = self.forecast
         mean = f.X[: self.n_act].mean(dim=1)
         return mean if f.offset is None else mean + f.a * f.offset
+
+    def innovation_ratio(self) -> torch.Tensor:
+        """RMS innovation of the last analysis over what the ensemble predicts, sqrt(mean var(HX) + R) (1 before
+        the first); a device scalar."""
+        if self._innovation is None:
+            return torch.ones((), device=self.plant.device, dtype=self.plant.dtype)
+        y_pol, HX = self._innovation
+        innovation = y_pol - HX.mean(dim=1)
+        return (innovation.square().mean() / (HX.var(dim=1).mean() + self.r_var)).sqrt()
 
     def turbulence_changed(self, params) -> None:
         self.model.update(params)
@@ -162,14 +189,16 @@ class ETKF(Controller):
         if value < self.cfg.collapse_ratio * self.spread0:
             raise DivergenceError(f"{self.name}: ensemble spread collapsed to {value:.3g} rad (initial "
                                   f"{self.spread0:.3g}) by frame {self.k}; raise controller.inflation")
-        ratio = float(self.innovation_ratio)
+        innovation_ratio = self.innovation_ratio()
+        ratio = float(innovation_ratio)
         if ratio > self.cfg.divergence_ratio:
             raise DivergenceError(f"{self.name}: diverged by frame {self.k}: innovations are {ratio:.3g} times what "
                                   f"the ensemble predicts (limit controller.divergence_ratio = "
                                   f"{self.cfg.divergence_ratio}); use more members, localisation or model_noise")
-        return {"spread": spread, "innovation_ratio": self.innovation_ratio}
+        return {"spread": spread, "innovation_ratio": innovation_ratio}
 
     def summary(self) -> dict:
         return {"members": self.m, "inflation": self.cfg.inflation, "model_noise": self.cfg.model_noise,
+                "solver": self.cfg.solver,
                 "noise_localisation": self.cfg.noise_localisation, "sampler": self.model.sigma.method,
                 "sampler_torus": self.model.sigma.T, **self.model.summary()}

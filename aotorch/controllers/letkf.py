@@ -8,7 +8,6 @@ import numpy as np
 import torch
 
 from ..geometry import decompose
-from ..linalg import etkf_analysis
 from ..schema import bounded, described, one_of
 from .etkf import ETKF, EnsembleConfig
 
@@ -48,12 +47,13 @@ class LETKF(ETKF):
     local state (its actuators in both blocks of x) with the slopes of its observation region. All domains are
     padded to n_max / p_max and stacked:
 
-        Xl = [X; 0][state_idx]  [B, n_max, m],   HXl = [HX; 0][obs_idx]  [B, p_max, m],
-        yl = [y; 0][obs_idx],   r_inv_l = [r_inv; 0][obs_idx] * taper   [B, p_max],
-        Xa_l = etkf_analysis(Xl, HXl, yl, r_inv_l, rho)     (one batched eigh of [B, m, m]),
+        Xl = X[state_idx]  [B, n_max, m],   HXl = HX[obs_idx]  [B, p_max, m],   yl = y[obs_idx],
+        r_inv_l = r_inv[obs_idx] * taper  (0 on padding)   [B, p_max],
+        Xa_l = etkf_analysis(Xl, HXl, yl, r_inv_l, rho)     (one batched square root of [B, m, m]),
 
-    then the estimation-domain rows are scattered back (each actuator belongs to exactly one domain). Padded
-    state rows are zero and padded observations have r_inv = 0, so padding changes nothing. With the ETKF's
+    then the estimation-domain rows are scattered back (each actuator belongs to exactly one domain). The padding
+    indices point at row 0: padded observations have r_inv = 0 (the analysis masks them out) and padded state
+    rows are never scattered back, so padding changes nothing and costs no copy. With the ETKF's
     noise localisation (default) the rows transformed are the domain's phi_{k-1} block (n_max / 2 rows) and
     phi_k^a = a phi_{k-1}^a + V follows (see :class:`ETKF`); otherwise both blocks (n_max rows).
 
@@ -91,7 +91,10 @@ class LETKF(ETKF):
             state_idx = torch.as_tensor(np.concatenate([s for s, _ in pads]), device=dev)
             self._layout[blocks * n] = self._scatter_plan(state_idx, blocks * n)
         self.obs_idx = torch.as_tensor(np.concatenate([o for _, o in pads]), device=dev)
-        self.r_inv_local = torch.cat([self.r_inv, self.r_inv.new_zeros(1)])[self.obs_idx] * self._taper(dev, dt)
+        padded = self.obs_idx >= g.n_slopes
+        # padded observations read slope 0 and get r_inv = 0: etkf_weights masks them out whatever they hold
+        self.obs_gather = torch.where(padded, 0, self.obs_idx)
+        self.r_inv_local = torch.where(padded, 0.0, self.r_inv[self.obs_gather] * self._taper(dev, dt))
         E = torch.zeros(n, self.n_domains, device=dev, dtype=dt)
         labels = np.concatenate([d.domain_of_actuator + sum(e.n_domains for e in self.decs[:j])
                                  for j, d in enumerate(self.decs)])
@@ -110,9 +113,10 @@ class LETKF(ETKF):
 
     @staticmethod
     def _scatter_plan(idx: torch.Tensor, rows: int):
-        """(gather index [B, r_max] with sentinel ``rows``, destination rows, source positions in [B * r_max])."""
+        """(gather index [B, r_max] with the padding pointing at row 0, destination rows, source positions in
+        [B * r_max]). Padded state rows may hold any value: their analyses are never scattered back."""
         valid = idx < rows
-        return idx, idx[valid], torch.nonzero(valid.flatten()).squeeze(1)
+        return torch.where(valid, idx, 0), idx[valid], torch.nonzero(valid.flatten()).squeeze(1)
 
     def _taper(self, dev, dt) -> torch.Tensor:
         """[B, p_max] localisation weights (ones without a taper)."""
@@ -132,25 +136,27 @@ class LETKF(ETKF):
         """Local transforms of ``rows`` [r, m] (r = 2 n_act for x, n_act for phi_{k-1}), one batched analysis,
         then the piston correction; returns (rows [r, m], the command-only offset or None)."""
         m = rows.shape[1]
-        idx, dst, src = self._layout[rows.shape[0]]
-        Xl = torch.cat([rows, rows.new_zeros(1, m)])[idx]                      # [B, r_max, m]
-        HXl = torch.cat([HX, HX.new_zeros(1, m)])[self.obs_idx]                # [B, p_max, m]
-        yl = torch.cat([y, y.new_zeros(1)])[self.obs_idx]                      # [B, p_max]
-        Xa_l = etkf_analysis(Xl, HXl, yl, self.r_inv_local, self.cfg.inflation, validate=False)
-        # each row lies in one domain per partition: the partitions' analyses are averaged
-        out = torch.zeros_like(rows).index_add_(0, dst, Xa_l.reshape(-1, m)[src])
-        if len(self.decs) > 1:
-            out = out / len(self.decs)
+        gather, dst, src = self._layout[rows.shape[0]]
+        with self.stage("gather"):
+            Xl, HXl, yl = rows[gather], HX[self.obs_gather], y[self.obs_gather]   # [B, r_max, m], [B, p_max, m]
+        Xa_l = self.local_analysis(Xl, HXl, yl, self.r_inv_local)
+        with self.stage("scatter"):
+            if len(self.decs) == 1:        # each row lies in exactly one domain
+                out = torch.empty_like(rows)
+                out[dst] = Xa_l.reshape(-1, m)[src]
+            else:                          # one domain per partition: the partitions' analyses are averaged
+                out = torch.zeros_like(rows).index_add_(0, dst, Xa_l.reshape(-1, m)[src]) / len(self.decs)
         if self.cfg.piston != "remove":
             return out, None
-        n = self.n_act
-        c = self.piston_solve @ (y - self.plant.fried.apply(out[-n:].mean(dim=1)))
-        shift = self.E @ c
-        blocks = rows.shape[0] // n
-        if self.cfg.piston_in_loop:
-            return out + shift.repeat(blocks)[:, None], None
-        # post-processing: phi_k^a carries the same offset as phi_{k-1}^a (times a in the localised form)
-        return out, shift * (a if blocks == 1 else 1.0)
+        with self.stage("piston"):
+            n = self.n_act
+            c = self.piston_solve @ (y - self.plant.fried.apply(out[-n:].mean(dim=1)))
+            shift = self.E @ c
+            blocks = rows.shape[0] // n
+            if self.cfg.piston_in_loop:
+                return out + shift.repeat(blocks)[:, None], None
+            # post-processing: phi_k^a carries the same offset as phi_{k-1}^a (times a in the localised form)
+            return out, shift * (a if blocks == 1 else 1.0)
 
     def summary(self) -> dict:
         out = super().summary()
