@@ -30,14 +30,14 @@ class DeformableMirror:
         x_act = (torch.arange(ns + 1, device=device, dtype=dtype) - ns / 2) * d
         x_pix = (torch.arange(n_pix, device=device, dtype=dtype) + 0.5 - n_pix / 2) * geometry.pixel_scale
         self.h1d = torch.exp(math.log(coupling) * ((x_pix[None, :] - x_act[:, None]) / d) ** 2)  # [ns+1, n_pix]
-        self._flat = torch.as_tensor(geometry.actuator_flat, device=device)
+        self.actuator_index = torch.as_tensor(geometry.actuator_flat, device=device)   # valid -> grid (flat)
         self.device, self.dtype = torch.device(device), dtype
 
     def surface(self, u: torch.Tensor) -> torch.Tensor:
         """Fine phase N u for commands u [..., n_act] -> [..., n_pix, n_pix]."""
         na = self.geometry.n_subaps + 1
         grid = u.new_zeros(*u.shape[:-1], na * na)
-        grid[..., self._flat] = u
+        grid[..., self.actuator_index] = u
         grid = grid.reshape(*u.shape[:-1], na, na)
         return self.h1d.T @ grid @ self.h1d
 

@@ -393,20 +393,25 @@ def _eigh_weights(A, Cd, k, workers):
 
 
 def _cholesky_weights(A, Cd, k):
-    """Cholesky root: A = L L^T, w = A^-1 Cd, W = sqrt(k) L^-T R (R rotates 1/sqrt(m) to L^T 1 / |L^T 1|)."""
+    """Cholesky root: A = L L^T, w = A^-1 Cd, W = sqrt(k) L^-T R (R rotates u = 1/sqrt(m) to v = L^T 1 / |L^T 1|).
+
+    R = I + K + K^2 / (1 + c) with K = v u^T - u v^T, c = u^T v, is the rank-2 update R = I + v p^T + u q^T,
+    p = (1 + c / (1 + c)) u - v / (1 + c), q = -(u + v) / (1 + c), so W = sqrt(k) (L^-T + (L^-T v) p^T +
+    (L^-T u) q^T): one triangular inverse and two rank-1 updates, no m x m assembly of R.
+    """
     m = A.shape[-1]
     L = torch.linalg.cholesky(A)
     w = torch.cholesky_solve(Cd, L)
     v = L.sum(dim=-2)[..., :, None]                   # L^T 1 (column sums)
     v = v / torch.linalg.vector_norm(v, dim=-2, keepdim=True)
     u = torch.full_like(v, 1 / math.sqrt(m))
-    c = (u * v).sum(dim=-2, keepdim=True)
-    vu, uv, vv, uu = v @ u.mT, u @ v.mT, v @ v.mT, u @ u.mT
-    eye = torch.eye(m, dtype=A.dtype, device=A.device)
-    # R = I + K + K^2 / (1 + c) with K = v u^T - u v^T, K^2 = c (v u^T + u v^T) - v v^T - u u^T
-    R = eye + vu - uv + (c * (vu + uv) - vv - uu) / (1 + c)
-    W = math.sqrt(k) * torch.linalg.solve_triangular(L.mT, R, upper=True)
-    return w, W
+    alpha = 1 / (1 + (u * v).sum(dim=-2, keepdim=True))
+    eye = torch.eye(m, dtype=A.dtype, device=A.device).expand_as(A)
+    LiT = torch.linalg.solve_triangular(L.mT, eye, upper=True)
+    p = (2 - alpha) * u - alpha * v                   # 1 + c / (1 + c) = 2 - 1 / (1 + c)
+    W = torch.baddbmm(LiT.reshape(-1, m, m), (LiT @ v).reshape(-1, m, 1), p.reshape(-1, 1, m))
+    W = torch.baddbmm(W, (LiT @ u).reshape(-1, m, 1), (-alpha * (u + v)).reshape(-1, 1, m))
+    return w, math.sqrt(k) * W.reshape(A.shape)
 
 
 def _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers):
@@ -502,8 +507,8 @@ def analysis_flops(
     Per solver, the products the code does (O(m^2) elementwise work and masks left out):
 
         eigh            eigh with vectors ~9 m^3, W = (V diag) V^T 2 m^3, w = V (V^T Cd / d) 4 m^2
-        cholesky        Cholesky m^3 / 3, W = L^-T R (triangular solve, m right-hand sides) m^3,
-                        w by two triangular solves 2 m^2
+        cholesky        Cholesky m^3 / 3, L^-T (triangular solve, m right-hand sides) m^3, the rank-2 update
+                        of L^-T 4 m^2 (left out), w by two triangular solves 2 m^2
         newton_schulz   3 GEMMs per iteration 6 m^3 x iterations, w = S (S^T Cd) 4 m^2;
                         a warm start adds X0^T A X0 4 m^3 and S = X0 Z 2 m^3
 

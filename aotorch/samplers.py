@@ -47,11 +47,11 @@ class CirculantSampler:
 
     On a T x T torus of pitch d the covariance c(minimum-image separation) is circulant with eigenvalues
     lambda = FFT2(c) (real, c even); e = FFT2(sqrt(lambda / T^2) (xi_1 + i xi_2)), xi iid N(0, 1), has real and
-    imaginary parts that are two independent samples of covariance circ(c). Negative lambda (a too small torus)
-    are clipped to 0 and :meth:`covariance` [n_act, n_act] is then the clipped embedding's covariance, computed
-    exactly, never c silently.
+    imaginary parts that are two independent samples of covariance circ(c) (members 2j and 2j + 1 of a draw).
+    Negative lambda (a too small torus) are clipped to 0 and :meth:`covariance` [n_act, n_act] is then the
+    clipped embedding's covariance, computed exactly, never c silently.
 
-    Cost per draw of m members: m T^2 / 2 normal draws and ceil(m/2) complex FFTs of T x T, about
+    Cost per draw of m members: m T^2 / 2 complex normal draws and ceil(m/2) complex FFTs of T x T, about
     2.5 m T^2 log2(T^2) flop (40 m, T = 162, m = 197: 0.2 GFLOP), instead of 2 n_act^2 m = 10.6 GFLOP for a
     dense Cholesky factor.
     ``method="cholesky"`` draws L xi with L the Cholesky factor of the covariance (same law, cheaper for small
@@ -80,8 +80,9 @@ class CirculantSampler:
         lam = np.clip(lam, 0.0, None)
         self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
         self._rc = geometry.actuator_rc
-        self._sqrt_lam = torch.as_tensor(np.sqrt(lam / self.T ** 2), device=device,
-                                         dtype=torch.float64 if dtype == torch.float64 else torch.float32)
+        real = torch.float64 if dtype == torch.float64 else torch.float32
+        self._complex = torch.complex128 if real == torch.float64 else torch.complex64
+        self._sqrt_lam_2 = torch.as_tensor(np.sqrt(2 * lam / self.T ** 2), device=device, dtype=real)
         self._flat = torch.as_tensor(self._rc[:, 0] * self.T + self._rc[:, 1], device=device)
         self.device, self.dtype = torch.device(device), dtype
         # measured on 2 CPU cores: Cholesky draws are faster up to 16 m (877 actuators)
@@ -106,8 +107,10 @@ class CirculantSampler:
                 self._chol = torch.linalg.cholesky(cov + jitter * eye).to(self.dtype)
             xi = torch.randn(self._chol.shape[0], m, generator=generator, device=self.device, dtype=self.dtype)
             return self._chol @ xi
-        h = (m + 1) // 2
-        xi = torch.randn(2, h, self.T, self.T, generator=generator, device=self.device, dtype=self._sqrt_lam.dtype)
-        e = torch.fft.fft2(self._sqrt_lam * torch.complex(xi[0], xi[1]))
-        fields = torch.cat([e.real, e.imag], dim=0).reshape(2 * h, -1)[:m]
-        return fields[:, self._flat].T.to(self.dtype).contiguous()
+        h, T = (m + 1) // 2, self.T
+        # complex normals with E|xi|^2 = 1 (real and imaginary parts of variance 1/2, hence sqrt(2) in
+        # _sqrt_lam_2): one draw of 2 T^2 values is cheaper than two real ones
+        xi = torch.randn(h, T, T, generator=generator, device=self.device, dtype=self._complex)
+        e = torch.view_as_real(torch.fft.fft2(self._sqrt_lam_2 * xi)).reshape(h, T * T, 2)[:, self._flat]
+        # member 2j is the real part of field j, member 2j + 1 its imaginary part
+        return e.permute(1, 0, 2).reshape(-1, 2 * h)[:, :m].to(self.dtype).contiguous()

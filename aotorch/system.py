@@ -11,7 +11,7 @@ from .atmosphere import FrozenFlowAtmosphere
 from .cache import Cache, fingerprint
 from .dm import DeformableMirror
 from .geometry import Geometry
-from .wfs import FriedModel, ShackHartmann
+from .wfs import FriedModel, ShackHartmann, corner_matrix
 
 DM_FITS = ("interpolate", "minimum_variance")
 
@@ -59,9 +59,24 @@ class Plant:
         """M_int = S N [p, n_act], the true slopes of each actuator poke."""
         return self.dm.interaction_matrix(self.wfs)
 
+    @cached_property
+    def _corner_influence(self) -> torch.Tensor:
+        """C H^T [n_subaps+1, n_subaps+1]: commands on the actuator grid -> DM surface at the subaperture corners,
+        along one axis (:func:`aotorch.wfs.corner_matrix`)."""
+        return corner_matrix(self.geometry, self.device, self.dtype) @ self.dm.h1d.T
+
     def dm_slopes(self, u: torch.Tensor) -> torch.Tensor:
-        """S N u [..., p]: the WFS slopes of the DM surface of commands u [..., n_act] (= M_int u)."""
-        return self.wfs.slopes(self.dm.surface(u))
+        """S N u [p]: the WFS slopes of the DM surface of commands u [n_act] (= M_int u). For the Fried WFS the
+        surface is needed only at the corners, (C H^T) U (C H^T)^T: two [n_subaps+1]^2 products instead of the
+        n_pix^2 surface (the same linear map, to rounding)."""
+        if self.wfs.model != "fried":
+            return self.wfs.slopes(self.dm.surface(u))
+        na = self.geometry.n_subaps + 1
+        grid = u.new_zeros(na * na)
+        grid[self.dm.actuator_index] = u
+        Hc = self._corner_influence
+        corners = (Hc @ grid.reshape(na, na) @ Hc.T).reshape(-1)
+        return self.fried.apply(corners[self.dm.actuator_index])
 
     def fit_key(self) -> str:
         """Fingerprint of everything the minimum-variance fit depends on: the geometry, the coupling and L0."""

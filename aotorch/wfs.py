@@ -5,6 +5,8 @@ each the phase difference across the subaperture in rad (not a gradient: tilt a*
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -32,6 +34,16 @@ def _extrapolate_border(x: torch.Tensor, dim: int) -> torch.Tensor:
     first = 2 * x.narrow(dim, 0, 1) - x.narrow(dim, 1, 1)
     last = 2 * x.narrow(dim, -1, 1) - x.narrow(dim, -2, 1)
     return torch.cat([first, x, last], dim=dim)
+
+
+def corner_matrix(geometry: Geometry, device="cpu", dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """C [n_subaps+1, n_pix]: :func:`corner_phase` along one axis, corner_phase(phi) = C phi C^T (the extrapolated
+    border included). The DM surface at the corners of commands U on the actuator grid is then
+    C (H^T U H) C^T = (C H^T) U (C H^T)^T: two small products (aotorch.system.Plant.dm_slopes)."""
+    q, ns = geometry.pixels_per_subap, geometry.n_subaps
+    padded = _extrapolate_border(torch.eye(geometry.n_pix, device=device, dtype=dtype), 0)
+    idx = torch.arange(ns + 1, device=device) * q                 # padded index of the pixel before the corner
+    return 0.5 * (padded[idx] + padded[idx + 1])
 
 
 class ShackHartmann:
@@ -95,7 +107,8 @@ class FriedModel:
     For subaperture (i, j) with corner phases a = phi(i, j), b = phi(i, j+1), c = phi(i+1, j), e = phi(i+1, j+1):
         s_x = ((b + e) - (a + c)) / 2,   s_y = ((c + e) - (a + b)) / 2.
     Piston and waffle ((-1)^(r+c)) give zero slopes; a tilt gives the exact difference across the subaperture.
-    Applied by gathering the four corners (no dense matrix needed at 40 m); ``dense()`` gives D [p, n_act].
+    Applied as a sparse CSR product (4 entries per row; at 40 m several times faster than gathering the corners on
+    a CPU, and cuSPARSE on a GPU); ``dense()`` gives D [p, n_act].
     """
 
     def __init__(self, geometry: Geometry, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64):
@@ -103,22 +116,34 @@ class FriedModel:
         grid = geometry.actuator_index_grid
         rc = geometry.subap_rc
         r, c = rc[:, 0], rc[:, 1]
-        corners = [grid[r, c], grid[r, c + 1], grid[r + 1, c], grid[r + 1, c + 1]]
-        idx = torch.as_tensor(np.stack(corners, axis=1), device=device)   # [n_valid_subaps, 4]: a, b, c, e
-        if bool((idx < 0).any()):
+        corners = np.stack([grid[r, c], grid[r, c + 1], grid[r + 1, c], grid[r + 1, c + 1]], axis=1)   # a, b, c, e
+        if (corners < 0).any():
             raise AssertionError("a valid subaperture lacks a Fried corner actuator")
-        self.corners = idx
+        self.corners = torch.as_tensor(corners, device=device)       # [n_valid_subaps, 4]
         self.device, self.dtype = torch.device(device), dtype
+        ns = len(corners)
+        rows = np.repeat(np.arange(2 * ns), 4)
+        cols = np.concatenate([corners, corners]).reshape(-1)
+        # s_x = (b + e - a - c) / 2, s_y = (c + e - a - b) / 2 in the corner order a, b, c, e
+        vals = np.concatenate([np.tile([-0.5, 0.5, -0.5, 0.5], ns), np.tile([-0.5, -0.5, 0.5, 0.5], ns)])
+        coo = torch.sparse_coo_tensor(torch.as_tensor(np.stack([rows, cols])), torch.as_tensor(vals),
+                                      (2 * ns, geometry.n_actuators), check_invariants=False).coalesce()
+        with warnings.catch_warnings():          # torch marks CSR "beta"; the product is all that is used
+            warnings.simplefilter("ignore", UserWarning)
+            self._csr = coo.to(device=device, dtype=dtype).to_sparse_csr()
 
     @property
     def shape(self) -> tuple[int, int]:
         return (self.geometry.n_slopes, self.geometry.n_actuators)
 
     def apply(self, phi: torch.Tensor) -> torch.Tensor:
-        """D phi for phi [n_act, ...] (actuators on the first axis, e.g. an ensemble [n_act, m]) -> [p, ...]."""
-        a, b, c, e = (phi[self.corners[:, k]] for k in range(4))
-        return torch.cat([0.5 * ((b + e) - (a + c)), 0.5 * ((c + e) - (a + b))], dim=0)
+        """D phi for phi [n_act] or [n_act, k] (actuators on the first axis, e.g. an ensemble [n_act, m])
+        -> [p] or [p, k]."""
+        D = self._csr
+        if phi.dtype != self.dtype or phi.device != D.device:
+            D = D.to(device=phi.device, dtype=phi.dtype)
+        return D @ phi
 
     def dense(self) -> torch.Tensor:
         """D as a dense [p, n_act] tensor."""
-        return self.apply(torch.eye(self.geometry.n_actuators, device=self.device, dtype=self.dtype))
+        return self._csr.to_dense()

@@ -616,15 +616,13 @@ def test_sampler_methods_agree(draws, geom8):
 
 
 def test_fft_real_and_imaginary_members_are_independent(geom8):
-    """Members j and j + h of one fft draw are the real and imaginary parts of one FFT: uncorrelated.
+    """Members 2j and 2j + 1 of one fft draw are the real and imaginary parts of one FFT: uncorrelated.
     t = (1/h) sum_k x_k^T A z_k has mean tr(A Cov(z, x)) = 0 and Var tr(A Sigma A^T Sigma) / h."""
     s = VonKarmanSampler(geom8, R0, L0, "cpu", F64, "fft")
     gen = torch.Generator().manual_seed(4)
     h = 1000
     X = torch.cat([s.sample(2 * 250, gen) for _ in range(h // 250)], dim=1).numpy()
-    pairs = [(X[:, k * 500: k * 500 + 250], X[:, k * 500 + 250: (k + 1) * 500]) for k in range(h // 250)]
-    x = np.concatenate([p[0] for p in pairs], axis=1)
-    z = np.concatenate([p[1] for p in pairs], axis=1)
+    x, z = X[:, 0::2], X[:, 1::2]
     Sigma = s.covariance().numpy()
     grid = geom8.actuator_index_grid
     right = np.zeros_like(Sigma)                                       # non-symmetric: i -> right neighbour

@@ -97,3 +97,32 @@ def test_interaction_matrix_is_wfs_of_dm(g8):
     m_int = dm.interaction_matrix(wfs, chunk=50)
     u = torch.randn(241, dtype=torch.float64)
     assert torch.allclose(m_int @ u, wfs.slopes(dm.surface(u)), atol=1e-10)
+
+
+@pytest.mark.parametrize("diameter, n_subaps, threshold", [(8.0, 16, 0.5), (16.0, 32, 0.5)])
+def test_fried_csr_product_is_the_corner_formula(diameter, n_subaps, threshold):
+    """D phi (sparse CSR) equals the Fried differences of the four corners, written here from the docstring."""
+    g = build_geometry(diameter, n_subaps, 10, threshold)
+    fried = FriedModel(g)
+    phi = torch.randn(g.n_actuators, 7, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    grid = g.actuator_index_grid
+    r, c = g.subap_rc[:, 0], g.subap_rc[:, 1]
+    a, b, cc, e = (phi[torch.as_tensor(grid[r + i, c + j])] for i, j in ((0, 0), (0, 1), (1, 0), (1, 1)))
+    ref = torch.cat([0.5 * ((b + e) - (a + cc)), 0.5 * ((cc + e) - (a + b))])
+    torch.testing.assert_close(fried.apply(phi), ref, rtol=0, atol=1e-14)
+    torch.testing.assert_close(fried.apply(phi[:, 0]), ref[:, 0], rtol=0, atol=1e-14)
+    torch.testing.assert_close(fried.dense() @ phi, ref, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("model", ["fried", "gradient"])
+def test_pol_slopes_of_the_dm_are_those_of_its_surface(model):
+    """Plant.dm_slopes (for the Fried WFS: the surface at the corners only, two small products) equals the WFS
+    slopes of the full DM surface, and M_int u."""
+    from aotorch.config import compose, parse_config
+    from aotorch.run import build_system
+
+    plant = build_system(parse_config(compose([f"wfs.model={model}", "sim.cache_dir=null"]))).plant
+    u = torch.randn(plant.geometry.n_actuators, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    ref = plant.wfs.slopes(plant.dm.surface(u))
+    torch.testing.assert_close(plant.dm_slopes(u), ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(plant.interaction_matrix @ u, ref, rtol=0, atol=1e-12)

@@ -142,9 +142,16 @@ class ETKF(Controller):
         with self.stage("gram"):
             A, Cd = ensemble_gram(HXf, y, r_inv, prior)
         with self.stage("sqrt"):
-            w, W = square_root(A, Cd, prior, solver=self.cfg.solver)
+            w, W = square_root(A, Cd, prior, solver=self.cfg.solver, workers=self.eigh_workers())
         with self.stage("transform"):
             return apply_transform(Xf, w, W)
+
+    def eigh_workers(self) -> int | None:
+        """On a CPU with t > 1 torch threads the batch of eigendecompositions is split over t threads of one LAPACK
+        thread each (:func:`aotorch.linalg.batched_eigh`): measured 1.3-1.5x faster than threading inside each
+        197 x 197 solve on 2 cores (README); None elsewhere."""
+        threads = torch.get_num_threads()
+        return threads if self.plant.device.type == "cpu" and threads > 1 else None
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act
