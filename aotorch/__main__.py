@@ -15,7 +15,7 @@ from .config import explain, parse_config
 from .controllers.base import DivergenceError
 from .linalg import RiccatiError
 from .loop import RunInterrupted
-from .run import run_experiment
+from .run import default_threads, run_experiment, set_threads
 from .schema import ConfigError
 
 
@@ -26,9 +26,13 @@ def fail(message: str, status: int = 2) -> None:
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    run_dir = HydraConfig.get().runtime.output_dir
+    hydra_cfg = HydraConfig.get()
+    run_dir = hydra_cfg.runtime.output_dir
     try:
-        summary = run_experiment(parse_config(cfg), run_dir)
+        run = parse_config(cfg)
+        if run.sim.threads is None:       # a parallel launcher's jobs share the cores
+            set_threads(default_threads(int(hydra_cfg.launcher.get("n_jobs", 1) or 1)))
+        summary = run_experiment(run, run_dir)
     except (ConfigError, RiccatiError, DivergenceError) as err:
         fail(str(err))
     except RunInterrupted as err:

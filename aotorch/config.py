@@ -147,6 +147,8 @@ class SimConfig:
     divergence_windows: int = bounded(3, 0, 10**6, doc="stop when the residual exceeds the open-loop turbulence in "
                                                         "this many consecutive log windows (0: only on blow-up)")
     cache_dir: Optional[str] = described("runs/cache", doc="offline results (DM fit, Riccati gains); null: none")
+    threads: Optional[int] = bounded(None, 1, 1024, doc="torch / BLAS threads of this run (null: the cores, divided "
+                                                        "by the jobs a parallel launcher runs at once)")
     max_memory_gb: Optional[float] = bounded(None, 0, 1e6, lo_open=True,
                                              doc="refuse runs estimated above this (null: 80 % of the available)")
 

@@ -12,6 +12,8 @@ import os
 import time
 from typing import Any, Mapping, NamedTuple
 
+import torch
+
 from .atmosphere import FrozenFlowAtmosphere
 from .cache import Cache, fingerprint, write_json_atomic
 from .config import RunConfig, parse_config, plain
@@ -102,7 +104,7 @@ def setup_id(run: RunConfig) -> str:
     for group in ("controller", "model"):
         cfg.pop(group)
     for key in ("progress", "log_interval", "image_interval", "cache_dir", "device", "divergence_windows",
-                "max_memory_gb"):
+                "max_memory_gb", "threads"):
         cfg["sim"].pop(key)
     return fingerprint(cfg)[:16]
 
@@ -110,6 +112,20 @@ def setup_id(run: RunConfig) -> str:
 def model_id(run: RunConfig) -> str:
     """Fingerprint of the turbulence model group (laws on the same model_id share (a, Q))."""
     return fingerprint(plain(run)["model"])[:16]
+
+
+def default_threads(concurrent_jobs: int = 1) -> int:
+    """Threads per run: the cores this process may use, shared by the jobs that run at once (at least 1)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores // max(1, concurrent_jobs))
+
+
+def set_threads(threads: int) -> None:
+    """torch intra-op threads and the BLAS / OpenMP pools (threadpoolctl) of this process."""
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(threads)
+    threadpool_limits(limits=threads)
 
 
 def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str, Any]:
@@ -121,6 +137,8 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str
     """
     run = cfg if isinstance(cfg, RunConfig) else parse_config(cfg)
     sim = run.sim
+    if sim.threads is not None:
+        set_threads(sim.threads)
     t0 = time.perf_counter()
     if sim.steps == 0:
         system = build_system(run)
@@ -167,4 +185,5 @@ def _summary_head(run: RunConfig, system: System) -> dict[str, Any]:
     return {"telescope": run.telescope.name, "controller": run.controller.name, "n_actuators": g.n_actuators,
             "n_subaps": g.n_valid_subaps, "n": g.n_state, "p": g.n_slopes, "n_pix": g.n_pix, "steps": run.sim.steps,
             "burn_in": run.sim.burn_in, "seed": run.sim.seed, "device": str(system.plant.device),
-            "dtype": run.sim.dtype, "noise_variance": run.wfs.noise_variance, "setup_id": setup_id(run)}
+            "dtype": run.sim.dtype, "noise_variance": run.wfs.noise_variance, "setup_id": setup_id(run),
+            "threads": torch.get_num_threads()}
