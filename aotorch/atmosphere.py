@@ -402,6 +402,14 @@ def _stencil_flat_indices(stencil: np.ndarray, size: int) -> dict:
             for axis, (i, j) in ((0, (depth, v)), (1, (v, depth)))}
 
 
+def ramp_progress(k: int, at_step: int, ramp_steps: int) -> float:
+    """Progress a(k) in [0, 1] of a scheduled change: [k >= at_step] for ramp_steps = 0, else
+    clip((k - at_step) / ramp_steps, 0, 1); a quantity q moves as q_0 + a(k) (q_1 - q_0)."""
+    if ramp_steps == 0:
+        return float(k >= at_step)
+    return min(max((k - at_step) / ramp_steps, 0.0), 1.0)
+
+
 def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float32,
                      oversample: float = _OVERSAMPLE, transients: bool = True) -> int:
     r"""Bytes that a :class:`FrozenFlowAtmosphere` allocates, whatever the number of frames.
@@ -717,11 +725,7 @@ class FrozenFlowAtmosphere:
     def _ramp(self, k: int) -> float:
         """Progress a(k) in [0, 1] of the scheduled change at frame k."""
         s = self.schedule
-        if s is None:
-            return 0.0
-        if s["ramp_steps"] == 0:
-            return float(k >= s["at_step"])
-        return min(max((k - s["at_step"]) / s["ramp_steps"], 0.0), 1.0)
+        return 0.0 if s is None else ramp_progress(k, s["at_step"], s["ramp_steps"])
 
     def _wind_scale(self, k: int) -> float:
         target = 1.0 if self.schedule is None else self.schedule["wind_scale"]

@@ -55,10 +55,12 @@ class ChangeConfig:
     r0: Optional[float] = bounded(None, 0.01, 100, doc="new Fried parameter (m); null: unchanged")
     wind_scale: Optional[float] = bounded(None, 0, 100, lo_open=True, doc="multiplier on all speeds; null: 1")
     ramp_steps: int = bounded(0, 0, 10**12, doc="0: a step; else a linear ramp over this many frames")
+    noise_variance: Optional[float] = bounded(None, 0, 10_000, doc="new WFS noise variance (rad^2 per slope; a guide "
+                                                                   "star flux change); null: unchanged")
 
     def check(self, run) -> list[tuple[str, str]]:
-        if self.r0 is None and self.wind_scale is None:
-            return [("atmosphere.change", "sets neither r0 nor wind_scale")]
+        if self.r0 is None and self.wind_scale is None and self.noise_variance is None:
+            return [("atmosphere.change", "sets none of r0, wind_scale, noise_variance")]
         return []
 
 
@@ -133,6 +135,19 @@ class ModelConfig:
 
 
 @dataclass
+class ProfilerConfig:
+    """``profiler=oracle|estimated``: how the laws learn the turbulence parameters (r0, wind scale, WFS noise)."""
+
+    name: str = one_of("oracle", ("oracle", "estimated"),
+                       doc="oracle: the simulator's true parameters (a baseline) | estimated: from the POL slopes")
+    window: int = bounded(500, 10, 10**6, doc="estimated: forgetting time of the slope statistics (frames)")
+    interval: int = bounded(100, 1, 10**6, doc="estimated: frames between estimates")
+    warmup: int = bounded(500, 1, 10**9, doc="estimated: frames before the first estimate reaches the law")
+    tolerance: float = bounded(0.02, 0, 10, doc="estimated: relative change of an estimate that is reported")
+    lags: Optional[int] = bounded(None, 3, 10_000, doc="estimated: largest slope lag (null: from the layer profile)")
+
+
+@dataclass
 class SimConfig:
     """``sim``: run length, seeds, numerics and output."""
 
@@ -181,6 +196,7 @@ class RunConfig:
     dm: DMConfig = field(default_factory=DMConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
     controller: Any = MISSING
 
     def check(self, run) -> list[tuple[str, str]]:
@@ -192,7 +208,7 @@ class RunConfig:
         # frozen flow is sampled at the frame rate: a layer crossing more than a subaperture per frame is a unit
         # mistake (mm/s for m/s, kHz for Hz), and would need screens of absurd size
         atm, pitch = self.atmosphere, self.telescope.diameter / self.telescope.n_subaps
-        wind = max(atm.speeds, default=0.0) * max(1.0, change.wind_scale or 1.0 if change else 1.0)
+        wind = max(atm.speeds, default=0.0) * max(1.0, (change.wind_scale or 1.0) if change else 1.0)
         if wind * atm.dt > pitch:
             move = f"a layer at {wind:g} m/s moves {wind * atm.dt:.3g} m per {atm.frequency:g} Hz frame, more than a " \
                    f"subaperture ({pitch:.3g} m)"

@@ -33,6 +33,17 @@ class RunLogger:
         for name, value in extra.items():
             w.add_scalar(f"controller/{name}", float(value), k_last)
 
+    def profiler(self, k: int, profiler, truth: Mapping[str, float]) -> None:
+        """The turbulence parameters in force (truth) next to the profiler's last estimate (the logger may know the
+        truth; the laws may not)."""
+        w = self.writer
+        for name, value in truth.items():
+            w.add_scalar(f"turbulence/{name}_true", float(value), k)
+        last = getattr(profiler, "last", None)
+        if last:
+            for name in ("r0", "wind_scale", "noise_variance"):
+                w.add_scalar(f"turbulence/{name}_estimate", float(last[name]), k)
+
     def estimate(self, k: int, error_rms: torch.Tensor) -> None:
         """RMS error (rad, piston removed) of the law's prediction of phi_k at the actuators."""
         self.writer.add_scalar("controller/error_rms", float(error_rms), k)

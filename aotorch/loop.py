@@ -4,12 +4,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from tqdm.auto import tqdm
 
 from .controllers.base import Controller, DivergenceError
 from .metrics import residual_variance
+from .profiler import OracleProfiler
 from .system import System
 
 
@@ -74,7 +76,8 @@ def _sync(device: torch.device) -> None:
 
 
 def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 0, log_interval: int = 100,
-             image_interval: int = 0, logger=None, progress: bool = False, divergence_windows: int = 3) -> LoopResult:
+             image_interval: int = 0, logger=None, progress: bool = False, divergence_windows: int = 3,
+             profiler=None, noise_variance: Callable[[int], float] | None = None) -> LoopResult:
     """Run ``steps`` frames of the closed loop at the AO frame rate.
 
     Timing convention (frame k, phi_k = atmosphere.step()):
@@ -85,6 +88,9 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
         sigma2_k   = piston-removed variance of residual_k over the pupil.
     At the frame before each log point the law's prediction of phi_{k+1} is compared with the true phase at
     the actuators (piston removed) and logged next to the law's own scalars (e.g. the ensemble spread).
+    ``noise_variance(k)``: the true WFS noise variance at frame k (default: the plant's, constant).
+    ``profiler`` (default: the oracle, :class:`aotorch.profiler.OracleProfiler`) sees y_k and u_{k-2} at each
+    frame; whatever it reports reaches the law through ``controller.turbulence_changed`` before the law's step.
     Results stay on the device and are copied to the host (and the logger) every ``log_interval`` frames,
     where :class:`DivergenceWatch` (``divergence_windows``) and the law's own checks (``controller.scalars()``)
     may raise DivergenceError. Ctrl-C raises :class:`RunInterrupted` (frames up to the last window are logged).
@@ -97,13 +103,17 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     # noise on every device (a KF run on CUDA then equals the CPU run to rounding).
     gen = torch.Generator()
     gen.manual_seed(seed + 1_000_003)
-    noise_std = math.sqrt(plant.noise_variance)
+    if noise_variance is None:
+        nominal = plant.noise_variance
+        noise_variance = lambda k: nominal      # noqa: E731
+    if profiler is None:
+        profiler = OracleProfiler(atm, noise_variance, plant.noise_variance)
+    profiler.reset()
     p = plant.geometry.n_slopes
     sigma2 = torch.empty(steps, device=device, dtype=dtype)
     open_loop = torch.empty(steps, device=device, dtype=dtype)
     s_prev = torch.zeros(p, device=device, dtype=dtype)
-    u_prev = controller.zeros_command()
-    params = {"r0": atm.r0, "wind_scale": 1.0}    # what the laws were built for
+    u_prev = u_prev2 = controller.zeros_command()          # u_{k-1} (applied during frame k), u_{k-2}
     window_ms = []
     watch = DivergenceWatch(controller, divergence_windows)
     _sync(device)
@@ -113,10 +123,6 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     k = 0
     try:
         for k in tqdm(range(steps), disable=not progress, desc=controller.name, unit="frame", mininterval=1.0):
-            params_k = atm.params(k)
-            if params_k != params:
-                controller.turbulence_changed(params_k)
-                params = params_k
             phi = atm.step()
             if pending is not None:
                 err = plant.wfs.actuator_phase(phi) - pending
@@ -126,11 +132,16 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
             sigma2[k] = residual_variance(residual, pupil)
             open_loop[k] = residual_variance(phi, pupil)
             if k % log_interval == 0:
-                block = torch.randn(min(log_interval, steps - k), p, generator=gen, dtype=torch.float64)
-                noise = (noise_std * block).to(device=device, dtype=dtype)
+                frames = range(k, min(k + log_interval, steps))
+                block = torch.randn(len(frames), p, generator=gen, dtype=torch.float64)
+                std = torch.tensor([math.sqrt(noise_variance(j)) for j in frames], dtype=torch.float64)
+                noise = (std[:, None] * block).to(device=device, dtype=dtype)
             y = s_prev + noise[k % log_interval]
             s_prev = plant.wfs.slopes(residual)
-            u_prev = controller.step(y)
+            params = profiler.observe(k, y, u_prev2)
+            if params is not None:
+                controller.turbulence_changed(params)
+            u_prev2, u_prev = u_prev, controller.step(y)
             if logger is not None and (k + 2) % log_interval == 0:
                 pending = controller.prediction()
             if image_interval and logger is not None and k % image_interval == 0:
@@ -144,6 +155,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
                 scalars = controller.scalars()          # also where the law checks itself for divergence
                 if logger is not None:
                     logger.frames(k_window, chunk, window_ms[-1], scalars)
+                    logger.profiler(k, profiler, dict(atm.params(k), noise_variance=noise_variance(k)))
                 t_window, k_window = time.perf_counter(), k + 1
     except KeyboardInterrupt:
         raise RunInterrupted(k, steps, k_window) from None

@@ -35,7 +35,7 @@ from .atmosphere import von_karman_covariance
 from .geometry import Geometry
 from .wfs import FriedModel
 
-__all__ = ["neighbour_differences", "SlopeStatistics", "TurbulenceEstimator"]
+__all__ = ["neighbour_differences", "SlopeStatistics", "TurbulenceEstimator", "OracleProfiler", "EstimatedProfiler"]
 
 SLOPES, DIFFERENCES = 0, 1           # channel rows of SlopeStatistics.moments()
 DEFAULT_WINDOW = 500                 # frames (1 s at 500 Hz); lambda = 1 - 1 / window
@@ -384,3 +384,100 @@ def _wind_range(wind_range) -> tuple[float, float]:
     if not (0 < low < 1 < high < math.inf):
         raise ValueError(f"wind_range must satisfy 0 < low < 1 < high < inf, got {wind_range!r}")
     return low, high
+
+
+class OracleProfiler:
+    """The comparison baseline: the true turbulence parameters of the simulator (r0, wind scale, WFS noise
+    variance at each frame), read from the atmosphere's schedule. The only profiler that sees the atmosphere;
+    no real system has it.
+
+    Parameters
+    ----------
+    atmosphere : the simulated atmosphere (its ``params(k)``: r0, wind_scale at frame k; ``r0``: the configured).
+    noise_variance : callable k -> the true WFS noise variance at frame k.
+    nominal_noise : the configured noise variance, the laws' starting value.
+    """
+
+    name = "oracle"
+
+    def __init__(self, atmosphere, noise_variance, nominal_noise: float):
+        self.atmosphere, self.noise_variance, self.nominal_noise = atmosphere, noise_variance, float(nominal_noise)
+        self.reset()
+
+    def reset(self) -> None:
+        # what the laws were built for: the configured turbulence and noise
+        self.sent = dict(r0=self.atmosphere.r0, wind_scale=1.0, noise_variance=self.nominal_noise)
+        self.updates = 0
+
+    def observe(self, k: int, y: torch.Tensor, u_delayed: torch.Tensor) -> dict | None:
+        """The parameters in force at frame k when they differ from those last reported (else None)."""
+        params = dict(self.atmosphere.params(k), noise_variance=float(self.noise_variance(k)))
+        if params == self.sent:
+            return None
+        self.sent, self.updates = params, self.updates + 1
+        return params
+
+    def summary(self) -> dict:
+        last = self.sent
+        return {"profiler": self.name, "profiler_updates": self.updates, "r0_estimate": last["r0"],
+                "wind_scale_estimate": last["wind_scale"], "noise_variance_estimate": last["noise_variance"]}
+
+
+class EstimatedProfiler:
+    """Online turbulence identification from what a real system has: y_pol_k = y_k + M_int u_{k-2} (formed here
+    from the slopes, the delayed command and the known plant), a :class:`TurbulenceEstimator`, and a rate limit.
+
+    Every ``interval`` frames after ``warmup`` frames it estimates (r0, wind scale, noise variance) and reports
+    them to the law when one moved by more than ``tolerance`` (relative) from what it last reported, so that the
+    noise of the estimate does not make a KF re-solve every time.
+
+    Parameters
+    ----------
+    plant : the known plant (geometry, Fried model, DM, WFS model); never the atmosphere.
+    prior : the configured turbulence (aotorch.turbulence_model.TurbulencePrior): L0 and the layer profile the
+        estimator scales, and the values reported before the first estimate.
+    window, lags : of the TurbulenceEstimator (frames).
+    interval, warmup : frames between estimates, frames before the first one.
+    tolerance : relative change that is reported.
+    """
+
+    name = "estimated"
+    NOISE_FLOOR = 1e-6           # rad^2: an estimated noise of 0 would make R singular
+
+    def __init__(self, plant, prior, window: float, interval: int, warmup: int, tolerance: float,
+                 lags: int | None = None):
+        self.plant, self.prior = plant, prior
+        self.interval, self.warmup = _integer("interval", interval, 1), _integer("warmup", warmup, 1)
+        if not isinstance(tolerance, Real) or not 0 <= tolerance < math.inf:
+            raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
+        self.tolerance = float(tolerance)
+        self.estimator = TurbulenceEstimator(plant.geometry, plant.fried, prior.L0, prior.speeds, prior.directions,
+                                             prior.fractions, prior.dt, window=window, lags=lags)
+        self.warmup = max(self.warmup, self.estimator.lags + 2)
+        self.reset()
+
+    def reset(self) -> None:
+        self.estimator.reset()
+        self.sent = dict(r0=self.prior.r0, wind_scale=1.0, noise_variance=self.plant.noise_variance)
+        self.last, self.history, self.updates = None, [], 0
+
+    def observe(self, k: int, y: torch.Tensor, u_delayed: torch.Tensor) -> dict | None:
+        """Add frame k's POL slopes; every ``interval`` frames (one host sync) the estimate, reported when it moved."""
+        self.estimator.update(y + self.plant.dm_slopes(u_delayed))
+        if k + 1 < self.warmup or (k + 1) % self.interval:
+            return None
+        est = self.estimator.estimate()
+        self.last = est
+        self.history.append({"frame": k, **{key: est[key] for key in ("r0", "wind_scale", "noise_variance")}})
+        params = dict(r0=est["r0"], wind_scale=est["wind_scale"],
+                      noise_variance=max(est["noise_variance"], self.NOISE_FLOOR))
+        if all(abs(params[key] / self.sent[key] - 1) <= self.tolerance for key in params):
+            return None
+        self.sent, self.updates = params, self.updates + 1
+        return params
+
+    def summary(self) -> dict:
+        last = self.last or {}
+        return {"profiler": self.name, "profiler_updates": self.updates, "r0_estimate": last.get("r0"),
+                "wind_scale_estimate": last.get("wind_scale"), "noise_variance_estimate": last.get("noise_variance"),
+                "profiler_history": self.history}

@@ -10,11 +10,11 @@ import logging
 import math
 import os
 import time
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple
 
 import torch
 
-from .atmosphere import FrozenFlowAtmosphere
+from .atmosphere import FrozenFlowAtmosphere, ramp_progress
 from .cache import Cache, fingerprint, write_json_atomic
 from .config import RunConfig, parse_config, plain
 from .controllers import CONTROLLERS, build_controller
@@ -25,6 +25,7 @@ from .logger import RunLogger
 from .loop import run_loop
 from .memory import check_memory
 from .metrics import coherent_energy
+from .profiler import EstimatedProfiler, OracleProfiler
 from .schema import ConfigError
 from .system import Plant, System
 from .turbulence_model import TurbulenceModel, build_model
@@ -82,6 +83,26 @@ def build_turbulence_model(run: RunConfig, plant: Plant) -> TurbulenceModel:
     with arguments_of("model", m, {"kind": "driving_noise", "a": "ar1"}):
         return build_model(m.driving_noise, plant.geometry, run.atmosphere.prior(), m.ar1, m.horizon, plant.device,
                            plant.dtype, m.sampler)
+
+
+def noise_schedule(run: RunConfig) -> Callable[[int], float]:
+    """The true WFS noise variance at frame k: the configured one, moving to ``atmosphere.change.noise_variance``
+    (a guide-star flux change) with the change's step or ramp."""
+    n0, change = run.wfs.noise_variance, run.atmosphere.change
+    if change is None or change.noise_variance is None:
+        return lambda k: n0
+    n1, at, ramp = change.noise_variance, change.at_step, change.ramp_steps
+    return lambda k: n0 + ramp_progress(k, at, ramp) * (n1 - n0)
+
+
+def build_profiler(run: RunConfig, system: System):
+    """The run's profiler: the oracle (reads the simulator's schedule) or the estimator (sees the plant only)."""
+    p = run.profiler
+    if p.name == "oracle":
+        return OracleProfiler(system.atmosphere, noise_schedule(run), run.wfs.noise_variance)
+    with arguments_of("profiler", p):
+        return EstimatedProfiler(system.plant, run.atmosphere.prior(), p.window, p.interval, p.warmup, p.tolerance,
+                                 p.lags)
 
 
 class Built(NamedTuple):
@@ -149,11 +170,13 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str
     summary = _summary_head(run, system)
     summary["build_s"] = time.perf_counter() - t0
     log.info("built %s / %s in %.2f s", run.telescope.name, run.controller.name, summary["build_s"])
+    profiler = build_profiler(run, system)
     logger = RunLogger(run_dir, sim.burn_in)
     try:
         result = run_loop(system, controller, sim.steps, seed=sim.seed, log_interval=sim.log_interval,
                           image_interval=sim.image_interval, logger=logger, progress=sim.progress,
-                          divergence_windows=sim.divergence_windows)
+                          divergence_windows=sim.divergence_windows, profiler=profiler,
+                          noise_variance=noise_schedule(run))
     except BaseException:
         logger.writer.close()          # what was logged stays readable; no summary.json
         raise
@@ -168,6 +191,7 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str
         "ms_per_step_median_window": result.ms_per_step_median_window,
     })
     summary.update(controller.summary())
+    summary.update(profiler.summary())
     if CONTROLLERS[run.controller.name].cls.needs_model:
         summary["model_id"] = model_id(run)
     hparams = {"telescope": run.telescope.name, "controller": run.controller.name,

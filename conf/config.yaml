@@ -9,6 +9,7 @@ defaults:
   - noise: mid
   - controller: integrator
   - model: frozen_flow     # the turbulence model of kf / etkf / letkf: frozen_flow | ar1 (the paper's)
+  - profiler: oracle       # how the laws learn r0, wind and noise: oracle (the truth) | estimated (POL slopes)
   - experiment: null
 
 hydra:

@@ -134,7 +134,7 @@ def _random_inputs(system, m, seed, blocks):
 
 
 class _Log:
-    """The three methods run_loop calls on a logger; keeps the controller scalars."""
+    """The methods run_loop calls on a logger; keeps the controller scalars."""
 
     def __init__(self):
         self.scalars = []
@@ -143,6 +143,9 @@ class _Log:
         self.scalars.append((k0, {k: float(v) for k, v in extra.items()}))
 
     def estimate(self, k, error_rms):
+        pass
+
+    def profiler(self, k, profiler, truth):
         pass
 
     def image(self, k, residual, pupil):

@@ -328,7 +328,7 @@ def test_turbulence_changed_is_called_once_before_the_frame(static_system, stati
     kinds = [e[0] for e in rec.events]
     # the controller learns of the change before it processes y_5 (frame 5), and only once
     assert kinds == ["y"] * 5 + ["changed"] + ["y"] * 4
-    assert rec.events[5][1] == {"r0": 0.4, "wind_scale": 1.0}
+    assert rec.events[5][1] == {"r0": 0.4, "wind_scale": 1.0, "noise_variance": 0.0}
 
 
 # ---------------------------------------------------------------------------------------------- determinism

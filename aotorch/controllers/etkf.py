@@ -86,17 +86,23 @@ class ETKF(Controller):
         super().__init__(plant, cfg)
         self.model = model
         self.m = cfg.members
-        self.r_var = plant.noise_variance + cfg.model_noise
-        dev, dt = plant.device, plant.dtype
-        self.r_inv = torch.full((self.p,), 1.0 / self.r_var, device=dev, dtype=dt)
+        dev = plant.device
+        self.set_noise_variance(plant.noise_variance)
         self.generator = torch.Generator(device=dev)
         self.seed = seed
         self.pol = PseudoOpenLoop(plant)
         self.reset()
 
+    def set_noise_variance(self, noise_variance: float) -> None:
+        """R = (noise_variance + model_noise) I in the analysis (r_inv [p])."""
+        self.r_var = noise_variance + self.cfg.model_noise
+        self.r_inv = torch.full((self.p,), 1.0 / self.r_var, device=self.plant.device, dtype=self.plant.dtype)
+
     def reset(self) -> None:
-        """Initial ensemble: phi_{-1} ~ N(0, s Sigma_phi) (the turbulence's law), phi_0 = a phi_{-1} + V."""
+        """Initial ensemble: phi_{-1} ~ N(0, s Sigma_phi) (the turbulence's law), phi_0 = a phi_{-1} + V; the
+        configured model and noise."""
         self.model.reset()
+        self.set_noise_variance(self.plant.noise_variance)
         self.generator.manual_seed(self.seed + 7_919)
         prev = self.model.sigma.sample(self.m, self.generator) * math.sqrt(self.model.scale)
         self.forecast = self.forecast_from(prev, self.initial_offset())
@@ -185,7 +191,10 @@ class ETKF(Controller):
         return (innovation.square().mean() / (HX.var(dim=1).mean() + self.r_var)).sqrt()
 
     def turbulence_changed(self, params) -> None:
+        """A new (a, Q) from the model (no Riccati solve) and, when given, the new noise variance in R."""
         self.model.update(params)
+        if "noise_variance" in params:
+            self.set_noise_variance(params["noise_variance"])
 
     def scalars(self) -> dict:
         X = self.forecast.X

@@ -1,8 +1,10 @@
 """The stationary Kalman filter (KF): the optimal reference for the shared linear turbulence model."""
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 
@@ -27,6 +29,8 @@ class KFConfig(KalmanTypeConfig):
     tol: float = bounded(1e-10, 0, 1, lo_open=True, hi_open=True,
                          doc="relative convergence of the doubling Riccati solver")
     max_iter: int = bounded(60, 1, 1000, doc="doubling iterations at most")
+    retune_latency: Optional[int] = bounded(0, 0, 10**9, doc="retune: frames before a re-solved gain is used (null: "
+                                                             "the measured solve time at the frame rate)")
 
 
 def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, tol: float, max_iter: int):
@@ -72,12 +76,17 @@ class KalmanFilter(Controller):
         super().__init__(plant, cfg)
         self.model = model
         self.D = plant.fried.dense()
-        self.r_var = plant.noise_variance + cfg.model_noise
-        self.retunes, self.retune_s = 0, 0.0
-        self._set_gain()
+        self.noise_variance = plant.noise_variance
+        self.retunes, self.retune_s, self.retune_latency_frames = 0, 0.0, None
+        self._apply(self._gain())
         self.riccati_s0, self.cache_hit0 = self.riccati_s, self.cache_hit
         self.pol = PseudoOpenLoop(plant)
         self.reset()
+
+    @property
+    def r_var(self) -> float:
+        """R / I = noise variance in force + model_noise."""
+        return self.noise_variance + self.cfg.model_noise
 
     def cache_key(self) -> str:
         """Fingerprint of everything P depends on: the geometry, the model in force, R and the solver settings."""
@@ -102,25 +111,37 @@ class KalmanFilter(Controller):
         blob, hit = self.plant.cache.get("kf", self.cache_key(), compute)
         return blob["P"], blob["riccati_s"], blob["iterations"], hit
 
-    def _set_gain(self) -> None:
-        P, self.riccati_s, self.riccati_iterations, self.cache_hit = self._solve()
+    def _gain(self) -> dict:
+        """The stationary gain of the model and R in force: a, P, A1 H [2 n_act, p], and how it was obtained."""
+        P, solve_s, iterations, hit = self._solve()
         dev, dt = self.plant.device, self.plant.dtype
-        a = self.a = self.model.a
-        self.P = P.to(dev, dt)
+        a = self.model.a
         H = augmented_gain(P, a, self.D.to("cpu", torch.float64), self.r_var)
         n = self.n_act
         # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
-        self.A1H = torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt)
+        return {"a": a, "P": P.to(dev, dt), "A1H": torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt),
+                "riccati_s": solve_s, "iterations": iterations, "hit": hit}
+
+    def _apply(self, gain: dict) -> None:
+        self.a, self.P, self.A1H = gain["a"], gain["P"], gain["A1H"]
+        self.riccati_s, self.riccati_iterations, self.cache_hit = gain["riccati_s"], gain["iterations"], gain["hit"]
 
     def reset(self) -> None:
-        """Zero state; a retuned filter goes back to the gain of the configured turbulence (from the cache)."""
-        if self.model.reset():
-            self._set_gain()
+        """Zero state; a retuned filter goes back to the gain of the configured turbulence and noise."""
+        changed = self.model.reset() or self.noise_variance != self.plant.noise_variance
+        self.noise_variance = self.plant.noise_variance
+        if changed:
+            self._apply(self._gain())
+        self.pending = None                    # (frame, gain) of a re-solve still "running" (retune_latency)
+        self.k = 0
         self.x = torch.zeros(2 * self.n_act, device=self.plant.device, dtype=self.plant.dtype)
         self.pol.reset()
         self.innovation_rms = torch.zeros((), device=self.plant.device, dtype=self.plant.dtype)
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
+        if self.pending is not None and self.k >= self.pending[0]:
+            self._apply(self.pending[1])
+            self.pending = None
         n = self.n_act
         y_pol = self.pol(y)
         innovation = y_pol - self.D @ self.x[n:]
@@ -129,22 +150,36 @@ class KalmanFilter(Controller):
         self.x = x_pred
         u = self.plant.fit_matrix @ x_pred[:n]
         self.pol.push(u)
+        self.k += 1
         return u
 
     def prediction(self) -> torch.Tensor:
         return self.x[: self.n_act]
 
     def turbulence_changed(self, params) -> None:
-        """``retune``: re-solve when r0^(-5/3) or the model's decorrelation rate moved by more than
-        ``retune_tolerance`` (relative) since the last solve (:meth:`TurbulenceModel.moved`), so a ramp costs a
-        few solves, not one per frame."""
-        if self.cfg.mode != "retune" or not self.model.moved(params, self.cfg.retune_tolerance):
+        """``retune``: re-solve when r0^(-5/3), the model's decorrelation rate (:meth:`TurbulenceModel.moved`) or
+        the noise variance moved by more than ``retune_tolerance`` (relative) since the last solve, so a ramp or a
+        noisy estimate costs a few solves, not one per frame. The new gain is used ``retune_latency`` frames
+        later (null: the solve's own time at the frame rate; a gain from the cache keeps the time it took when
+        it was computed), the old one until then."""
+        cfg = self.cfg
+        noise = params.get("noise_variance", self.noise_variance)
+        noise_moved = abs(noise / self.noise_variance - 1) > cfg.retune_tolerance
+        if cfg.mode != "retune" or not (noise_moved or self.model.moved(params, cfg.retune_tolerance)):
             return
         t0 = time.perf_counter()
         self.model.update(params)
-        self._set_gain()
+        self.noise_variance = noise
+        gain = self._gain()
+        latency = cfg.retune_latency if cfg.retune_latency is not None else \
+            math.ceil(gain["riccati_s"] / self.model.prior.dt)
+        if latency == 0:
+            self._apply(gain)
+        else:
+            self.pending = (self.k + latency, gain)
         self.retunes += 1
         self.retune_s += time.perf_counter() - t0
+        self.retune_latency_frames = latency
 
     def scalars(self) -> dict:
         return {"innovation_rms": self.innovation_rms}
@@ -153,5 +188,6 @@ class KalmanFilter(Controller):
         out = self.model.summary()
         out.update({"riccati_s": self.riccati_s0, "riccati_cache_hit": self.cache_hit0,
                     "riccati_iterations": self.riccati_iterations, "model_noise": self.cfg.model_noise,
-                    "kf_mode": self.cfg.mode, "retunes": self.retunes, "retune_s": self.retune_s})
+                    "kf_mode": self.cfg.mode, "retunes": self.retunes, "retune_s": self.retune_s,
+                    "retune_latency_frames": self.retune_latency_frames})
         return out

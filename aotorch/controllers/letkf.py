@@ -76,7 +76,8 @@ class LETKF(ETKF):
     name = "letkf"
 
     def __init__(self, plant, cfg: LETKFConfig, *, model, seed=0):
-        super().__init__(plant, cfg, model=model, seed=seed)
+        # the batched layout first: the ETKF's set-up (R, the first ensemble) already uses it
+        self.plant, self.cfg = plant, cfg
         g = plant.geometry
         dev, dt = plant.device, plant.dtype
         self.decs = [decompose(g, cfg.domains_per_side, cfg.margin, cfg.min_actuators, shifted=bool(j))
@@ -94,7 +95,7 @@ class LETKF(ETKF):
         padded = self.obs_idx >= g.n_slopes
         # padded observations read slope 0 and get r_inv = 0: etkf_weights masks them out whatever they hold
         self.obs_gather = torch.where(padded, 0, self.obs_idx)
-        self.r_inv_local = torch.where(padded, 0.0, self.r_inv[self.obs_gather] * self._taper(dev, dt))
+        self.obs_weight = torch.where(padded, 0.0, self._taper(dev, dt))          # [B, p_max]
         E = torch.zeros(n, self.n_domains, device=dev, dtype=dt)
         labels = np.concatenate([d.domain_of_actuator + sum(e.n_domains for e in self.decs[:j])
                                  for j, d in enumerate(self.decs)])
@@ -104,6 +105,12 @@ class LETKF(ETKF):
         # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0. Computed in
         # float64: in float32 the null singular value (~1e-7) would pass the cut and invert into a huge piston.
         self.piston_solve = torch.linalg.pinv(G.double(), rtol=1e-10).to(dt)     # [B, p]
+        super().__init__(plant, cfg, model=model, seed=seed)
+
+    def set_noise_variance(self, noise_variance: float) -> None:
+        """R in every local analysis too: r_inv_l = taper / (noise_variance + model_noise), 0 on padding."""
+        super().set_noise_variance(noise_variance)
+        self.r_inv_local = (1.0 / self.r_var) * self.obs_weight
 
     def initial_offset(self):
         """Post-processing (``piston_in_loop=false``) starts from zero offsets; otherwise none."""

@@ -2,6 +2,7 @@
 # Beyond the paper: at 3 s the seeing degrades (r0 0.525 -> 0.35 m) and the wind speeds up by 1.5x.
 defaults:
   - override /telescope: 8m
+  - override /profiler: estimated   # the laws learn the change from their own WFS data (profiler=oracle: the truth)
 atmosphere:
   change:
     at_step: 1500
