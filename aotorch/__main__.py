@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import traceback
 
 import hydra
@@ -51,8 +52,16 @@ def main(cfg: DictConfig) -> float:
     return summary.get("coherent_energy", float("nan"))
 
 
+def _quiet_writer_errors(args) -> None:
+    """TensorBoard writes from a thread: its OSError (a full disk) reaches the main thread, which reports it in one
+    line; the thread's own traceback is not printed."""
+    if not issubclass(args.exc_type, OSError):
+        sys.__excepthook__(args.exc_type, args.exc_value, args.exc_traceback)
+
+
 def cli() -> None:
     """Run the app; composition errors (unknown keys, wrong types, bad overrides) become one line, exit 2."""
+    threading.excepthook = _quiet_writer_errors
     full_error = os.environ.get("HYDRA_FULL_ERROR") == "1"
     os.environ["HYDRA_FULL_ERROR"] = "1"       # let composition errors reach us instead of Hydra's report
     try:
@@ -61,6 +70,8 @@ def cli() -> None:
         if full_error:
             raise
         fail(explain(err))
+    except OSError as err:           # Hydra cannot create the run directory or write its .hydra files
+        fail(f"cannot write {err.filename or 'the run directory'}: {err.strerror or err}", status=1)
     except ValueError as err:        # Hydra's own override parsing (e.g. controller=null) raises plain ValueError
         if full_error or "/hydra/" not in traceback.extract_tb(err.__traceback__)[-1].filename:
             raise

@@ -81,9 +81,11 @@ def write_atomic(path: str, data: bytes, mode: int = 0o644) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, mode)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError):       # name the file the caller asked for, not the temporary one
+            raise OSError(err.errno, err.strerror, path) from None
         raise
 
 

@@ -127,6 +127,8 @@ class ModelConfig:
     sampler: str = one_of("auto", SAMPLER_METHODS, doc="exact sampler of Sigma_phi and Q (same covariance)")
 
     def check(self, run) -> list[tuple[str, str]]:
+        if not CONTROLLERS[run.controller.name].cls.needs_model:
+            return []                      # a law without a turbulence model never builds it
         atm = run.atmosphere
         if self.driving_noise == "frozen_flow" and not any(v * f > 0 for v, f in zip(atm.speeds, atm.fractions)):
             return [("model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a "
