@@ -98,6 +98,19 @@ def warn(message: str) -> None:
     print(f"aotorch: warning: {message}", file=sys.stderr, flush=True)
 
 
+def notice(message: str) -> None:
+    """One line on stderr before a long offline computation (what it computes, about how long)."""
+    print(f"aotorch: {message}", file=sys.stderr, flush=True)
+
+
+def announced(message: str, compute: Callable[[], Any]) -> Callable[[], Any]:
+    """``compute`` that first prints ``message`` (for :meth:`Cache.get`: only a miss computes)."""
+    def run():
+        notice(message)
+        return compute()
+    return run
+
+
 class Cache:
     """A directory of checksummed results, ``<directory>/<prefix>-<key[:20]>.pt``.
 

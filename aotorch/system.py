@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from .atmosphere import FrozenFlowAtmosphere
-from .cache import Cache, fingerprint
+from .cache import Cache, announced, fingerprint
 from .dm import DeformableMirror
 from .geometry import Geometry
 from .wfs import FriedModel, ShackHartmann, corner_matrix
@@ -89,7 +89,13 @@ class Plant:
         a fingerprint of the geometry, the coupling and L0)."""
         if self.dm_fit == "interpolate":
             return self.dm.fit_matrix()
-        fit, _ = self.cache.get("fit", self.fit_key(), lambda: self.dm.minimum_variance_fit(self.L0))
+        g = self.geometry
+        flop = 2 * int(g.pupil.sum()) * g.n_actuators ** 2
+        compute = lambda: self.dm.minimum_variance_fit(self.L0)      # noqa: E731
+        if flop > 1e10:
+            compute = announced(f"computing the minimum-variance DM fit of {g.n_actuators} actuators ({flop:.1e} "
+                                f"flop, about {flop / 3e9:.0f} s on 2 cores; cached)", compute)
+        fit, _ = self.cache.get("fit", self.fit_key(), compute)
         return fit.to(self.device, self.dtype)
 
 

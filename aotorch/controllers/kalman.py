@@ -8,7 +8,7 @@ from typing import Optional
 
 import torch
 
-from ..cache import fingerprint
+from ..cache import announced, fingerprint
 from ..linalg import RiccatiError, kalman_gain, solve_filter_dare
 from ..schema import bounded, one_of
 from .base import Controller, KalmanTypeConfig, PseudoOpenLoop
@@ -108,6 +108,11 @@ class KalmanFilter(Controller):
                                    f"{cfg.max_iter}): {err}") from None
             return {"P": P, "riccati_s": time.perf_counter() - t0, "iterations": iterations}
 
+        n = self.n_act
+        if n > 1000:                       # ~13 doubling steps of ~12 n^3 flop
+            flop = 13 * 12 * n ** 3
+            compute = announced(f"solving the Riccati equation of {n} actuators (doubling, about {flop:.1e} flop: "
+                                f"~{flop / 3e10 / 60:.0f} min on 2 cores; cached)", compute)
         blob, hit = self.plant.cache.get("kf", self.cache_key(), compute)
         return blob["P"], blob["riccati_s"], blob["iterations"], hit
 
