@@ -1,0 +1,83 @@
+"""``python -m aotorch``: the Hydra app (configs under conf/, schemas in aotorch/config.py)."""
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import traceback
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import HydraException
+from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
+
+from .config import explain, parse_config
+from .controllers.base import DivergenceError
+from .linalg import RiccatiError
+from .loop import RunInterrupted
+from .run import default_threads, run_experiment, set_threads
+from .schema import ConfigError
+
+
+def fail(message: str, status: int = 2) -> None:
+    print(f"aotorch: error: {message}", file=sys.stderr)
+    sys.exit(status)
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    hydra_cfg = HydraConfig.get()
+    run_dir = hydra_cfg.runtime.output_dir
+    try:
+        run = parse_config(cfg)
+        if run.sim.threads is None:       # a parallel launcher's jobs share the cores
+            set_threads(default_threads(int(hydra_cfg.launcher.get("n_jobs", 1) or 1)))
+        summary = run_experiment(run, run_dir)
+    except (ConfigError, RiccatiError, DivergenceError) as err:
+        fail(str(err))
+    except RunInterrupted as err:
+        print(f"aotorch: interrupted at frame {err.frame} of {err.steps}; the TensorBoard file in {run_dir} holds "
+              f"frames 0-{err.logged - 1}; no summary.json", file=sys.stderr)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        print("aotorch: interrupted before the loop started; no summary.json", file=sys.stderr)
+        sys.exit(130)
+    except OSError as err:
+        fail(f"cannot write {err.filename or run_dir}: {err.strerror or err}", status=1)
+    print(" ".join(f"{k}={summary[k]:.6g}" if isinstance(summary[k], float) else f"{k}={summary[k]}"
+                   for k in ("telescope", "controller", "steps", "coherent_energy", "residual_variance",
+                             "ms_per_step") if k in summary))
+    print(f"results: {run_dir}")
+    return summary.get("coherent_energy", float("nan"))
+
+
+def _quiet_writer_errors(args) -> None:
+    """TensorBoard writes from a thread: its OSError (a full disk) reaches the main thread, which reports it in one
+    line; the thread's own traceback is not printed."""
+    if not issubclass(args.exc_type, OSError):
+        sys.__excepthook__(args.exc_type, args.exc_value, args.exc_traceback)
+
+
+def cli() -> None:
+    """Run the app; composition errors (unknown keys, wrong types, bad overrides) become one line, exit 2."""
+    threading.excepthook = _quiet_writer_errors
+    full_error = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    os.environ["HYDRA_FULL_ERROR"] = "1"       # let composition errors reach us instead of Hydra's report
+    try:
+        main()
+    except (HydraException, OmegaConfBaseException) as err:
+        if full_error:
+            raise
+        fail(explain(err))
+    except OSError as err:           # Hydra cannot create the run directory or write its .hydra files
+        fail(f"cannot write {err.filename or 'the run directory'}: {err.strerror or err}", status=1)
+    except ValueError as err:        # Hydra's own override parsing (e.g. controller=null) raises plain ValueError
+        if full_error or "/hydra/" not in traceback.extract_tb(err.__traceback__)[-1].filename:
+            raise
+        nulls = [a.partition("=")[0] for a in sys.argv[1:] if a.endswith("=null") and "." not in a]
+        fail(f"{nulls[0]}: a config group needs one of its presets, got null" if nulls else str(err).splitlines()[0])
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,798 @@
+"""Von Karman turbulence: theory, random phase screens and frozen-flow layers.
+
+Conventions (shared by the whole package):
+
+* phase in radians at the science wavelength (1.654 um); ``r0`` (m) is the
+  Fried parameter *at that wavelength*, so no chromatic scaling happens here;
+* a square pupil grid of ``n_pix`` x ``n_pix`` pixels of ``pixel_scale`` (m),
+  pixel centres at ``x_i = (i + 0.5 - n_pix / 2) * pixel_scale``;
+* arrays are indexed ``[row = y, col = x]``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from numbers import Integral, Real
+
+import numpy as np
+import scipy.integrate
+import scipy.special
+import torch
+
+__all__ = [
+    "von_karman_psd",
+    "von_karman_covariance",
+    "von_karman_structure_function",
+    "piston_removed_variance",
+    "von_karman_screens",
+    "FrozenFlowAtmosphere",
+    "atmosphere_bytes",
+]
+
+# (24/5 Gamma(6/5))^{5/6}: the factor linking r0 to the Kolmogorov constant;
+# 2 * this = 6.8839 is the coefficient of D(r) = 6.88 (r / r0)^{5/3}.
+_FRIED = (24.0 / 5.0 * math.gamma(6.0 / 5.0)) ** (5.0 / 6.0)
+# Phase PSD constant, ~0.022896.
+_PSD_CONST = _FRIED * math.gamma(11.0 / 6.0) ** 2 / (2.0 * math.pi ** (11.0 / 3.0))
+# Covariance constant, ~0.08583: Gamma(11/6) / (2^{5/6} pi^{8/3}) * _FRIED.
+_COV_CONST = math.gamma(11.0 / 6.0) / (2.0 ** (5.0 / 6.0) * math.pi ** (8.0 / 3.0)) * _FRIED
+# lim_{x -> 0} x^{5/6} K_{5/6}(x) = 2^{-1/6} Gamma(5/6).
+_XK_AT_ZERO = 2.0 ** (-1.0 / 6.0) * math.gamma(5.0 / 6.0)
+
+# Levels of Lane et al. subharmonics added below the FFT grid's fundamental.
+_SUBHARMONIC_LEVELS = 3
+# Stored layer side / n_pix.
+_OVERSAMPLE = 1.0
+# Point spacing / 2^k on the stencil line 1 + 2^k lines behind a new line (k >= 1).
+_FAR_SPACING = 2
+# Extruded lines whose innovations a layer draws at once.
+_NOISE_BLOCK = 32
+# Screen elements per FFT batch; bounds the peak memory of the generator
+# (2^22 complex128 elements = 64 MiB per temporary).
+_BATCH_ELEMENTS = 2**22
+
+
+def _require_positive(name: str, value) -> float:
+    if not isinstance(value, Real) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _require_int(name: str, value, minimum: int) -> int:
+    if not isinstance(value, Integral) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def von_karman_psd(f, r0: float, L0: float):
+    r"""Von Karman phase power spectral density (rad^2 m^2).
+
+    .. math::
+        W(f) = c \, r_0^{-5/3} (f^2 + L_0^{-2})^{-11/6},\qquad
+        c = \frac{(\tfrac{24}{5}\Gamma(\tfrac65))^{5/6}\,\Gamma(\tfrac{11}{6})^2}{2\pi^{11/3}}
+          \approx 0.02290
+
+    Args:
+        f: spatial frequency modulus (cycles / m), tensor of any shape (plain
+            arithmetic, so numpy arrays and floats work too).
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+
+    Returns:
+        W(f), same shape, dtype and device as ``f``.
+    """
+    return _PSD_CONST * r0 ** (-5.0 / 3.0) * (f * f + L0 ** -2.0) ** (-11.0 / 6.0)
+
+
+def von_karman_covariance(r, r0: float, L0: float):
+    r"""Von Karman phase covariance B(r) (rad^2) at separation r (m).
+
+    .. math::
+        B(r) = \Big(\frac{L_0}{r_0}\Big)^{5/3} c_B\, x^{5/6} K_{5/6}(x),\quad
+        x = \frac{2\pi r}{L_0},\quad
+        c_B = \frac{\Gamma(\tfrac{11}{6})}{2^{5/6}\pi^{8/3}}
+              \big(\tfrac{24}{5}\Gamma(\tfrac65)\big)^{5/6} \approx 0.08583
+
+    with the exact limit :math:`B(0) = (L_0/r_0)^{5/3} c_B 2^{-1/6}\Gamma(5/6)
+    \approx 0.0863 (L_0/r_0)^{5/3}`, equal to :math:`\int_0^\infty 2\pi f W(f) df`.
+    (:math:`c_B = 2^{1/6}\Gamma(11/6)/(2\pi^{8/3})(\ldots)^{5/6}`: the factor
+    1/2 is what makes B(0) match the PSD integral.)
+
+    Evaluated with ``scipy.special.kv`` in float64 on the CPU.
+
+    Args:
+        r: separations (m), any shape; |r| is used (B is even).
+            A torch tensor gives a torch tensor of the same dtype and device;
+            a numpy array gives a numpy float64 array, a float a np.float64.
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+
+    Returns:
+        B(r), same shape as ``r``.
+    """
+    is_torch = isinstance(r, torch.Tensor)
+    r_np = r.detach().cpu().to(torch.float64).numpy() if is_torch else np.asarray(r, dtype=np.float64)
+    x = 2.0 * math.pi * np.abs(r_np) / L0
+    # kv(5/6, 0) is inf; substitute a harmless argument and patch in the limit.
+    safe_x = np.where(x > 0.0, x, 1.0)
+    xk = np.where(x > 0.0, safe_x ** (5.0 / 6.0) * scipy.special.kv(5.0 / 6.0, safe_x), _XK_AT_ZERO)
+    b = (L0 / r0) ** (5.0 / 3.0) * _COV_CONST * xk
+    if is_torch:
+        return torch.as_tensor(b).to(device=r.device, dtype=r.dtype)
+    return b
+
+
+def von_karman_structure_function(r, r0: float, L0: float):
+    r"""Von Karman phase structure function D(r) = 2 (B(0) - B(r)) (rad^2).
+
+    For r << L0, :math:`D(r) \approx 6.88 (r/r_0)^{5/3} [1 - 1.485 (r/L_0)^{1/3}]`.
+    Computed as a difference of covariances, so about
+    :math:`\log_{10}(B(0)/D(r))` significant digits are lost at tiny r
+    (3 of 16 at r = 1 cm, r0 = 0.525 m, L0 = 25 m).
+
+    Args:
+        r: separations (m), any shape; same type rules as
+            :func:`von_karman_covariance`.
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+
+    Returns:
+        D(r), same shape and type as ``r``.
+    """
+    b0 = (L0 / r0) ** (5.0 / 3.0) * _COV_CONST * _XK_AT_ZERO
+    return 2.0 * (b0 - von_karman_covariance(r, r0, L0))
+
+
+def piston_removed_variance(D: float, r0: float, L0: float) -> float:
+    r"""Expected piston-removed phase variance (rad^2) over a circular pupil.
+
+    .. math::
+        \sigma^2 = \int_0^\infty 2\pi f\, W(f)
+            \Big[1 - \Big(\frac{2 J_1(\pi D f)}{\pi D f}\Big)^2\Big] df
+          = B(0) - \int_0^\infty 2\pi f\, W(f)
+            \Big(\frac{2 J_1(\pi D f)}{\pi D f}\Big)^2 df
+
+    The second form is used: B(0) is exact and the piston integrand decays
+    as f^{-17/3} (instead of f^{-8/3}), so ``scipy.integrate.quad`` over
+    segments of width 1/D up to f = 400/D leaves a neglected tail below
+    1e-12 relative.  About 21.80 rad^2 for D = 8 m, r0 = 0.525 m, L0 = 25 m.
+
+    Args:
+        D: pupil diameter (m).
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+    """
+    D = _require_positive("D", D)
+    r0 = _require_positive("r0", r0)
+    L0 = _require_positive("L0", L0)
+
+    def piston(f: float) -> float:
+        u = math.pi * D * f
+        airy = 1.0 if u == 0.0 else 2.0 * scipy.special.j1(u) / u
+        return 2.0 * math.pi * f * von_karman_psd(f, r0, L0) * airy * airy
+
+    total = 0.0
+    for k in range(400):
+        a, b = k / D, (k + 1) / D
+        # The PSD knee at 1/L0 would otherwise sit unresolved inside a segment.
+        knee = [1.0 / L0] if a < 1.0 / L0 < b else None
+        total += scipy.integrate.quad(piston, a, b, points=knee, epsabs=0.0, epsrel=1e-12, limit=200)[0]
+    return float(von_karman_covariance(0.0, r0, L0)) - total
+
+
+def fft_size(n: int) -> int:
+    """Smallest integer >= n whose only prime factors are 2, 3 and 5."""
+    m = max(int(n), 1)
+    while True:
+        rest = m
+        for p in (2, 3, 5):
+            while rest % p == 0:
+                rest //= p
+        if rest == 1:
+            return m
+        m += 1
+
+
+def _screen_spectrum(ny: int, nx: int, dx: float, r0: float, L0: float):
+    r"""Fourier modes of the screen generator and their variances.
+
+    Main grid (periodic ``ny`` x ``nx`` grid, spacing dx):
+    :math:`f_x = k/(n_x dx)`, :math:`f_y = l/(n_y dx)` (FFT order), variance
+    :math:`\sigma^2_{kl} = W(f_{kl})\,\Delta f_x \Delta f_y` with the f = 0
+    mode removed.  Subharmonics (Lane et al. 1992), level p = 1..3:
+    :math:`f = (m \Delta f_x / 3^p,\ n \Delta f_y / 3^p)`,
+    :math:`m, n \in \{-1, 0, 1\}`, (m, n) != (0, 0), variance
+    :math:`W(f)\,\Delta f_x \Delta f_y / 9^p`.
+
+    Returns:
+        var_main [ny, nx] (float64, CPU), and for the 8 * 3 = 24 subharmonics
+        fx_sub [24], fy_sub [24], var_sub [24] (float64, CPU).
+    """
+    dfx, dfy = 1.0 / (nx * dx), 1.0 / (ny * dx)
+    fx = torch.fft.fftfreq(nx, d=dx, dtype=torch.float64)
+    fy = torch.fft.fftfreq(ny, d=dx, dtype=torch.float64)
+    var_main = von_karman_psd(torch.hypot(fy[:, None], fx[None, :]), r0, L0) * (dfx * dfy)
+    var_main[0, 0] = 0.0
+
+    levels = torch.arange(1, _SUBHARMONIC_LEVELS + 1, dtype=torch.float64)[:, None]
+    m, n = torch.meshgrid(torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64),
+                          torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64), indexing="ij")
+    off_centre = (m != 0) | (n != 0)
+    m, n = m[off_centre][None, :], n[off_centre][None, :]
+    shrink = 3.0 ** -levels
+    fx_sub = (m * dfx * shrink).reshape(-1)
+    fy_sub = (n * dfy * shrink).reshape(-1)
+    var_sub = (von_karman_psd(torch.hypot(fx_sub, fy_sub), r0, L0)
+               * (dfx * dfy * (shrink**2).expand(-1, m.shape[1]).reshape(-1)))
+    return var_main, fx_sub, fy_sub, var_sub
+
+
+def _von_karman_rect_screens(count: int, ny: int, nx: int, dx: float, r0: float, L0: float,
+                             generator: torch.Generator) -> torch.Tensor:
+    r"""Independent Von Karman screens on a periodic ``ny`` x ``nx`` grid (rad).
+
+    .. math::
+        z(\mathbf x) = \sum_{\mathbf k} \sigma_{\mathbf k} w_{\mathbf k}
+            e^{2\pi i \mathbf f_{\mathbf k}\cdot\mathbf x}
+          + \sum_{s} \sigma_s w_s e^{2\pi i \mathbf f_s\cdot\mathbf x},
+        \qquad w = g_1 + i g_2,\ g_{1,2} \sim N(0, 1)
+
+    (modes and variances from :func:`_screen_spectrum`; the first sum is one
+    FFT).  Because the mode set is symmetric under f -> -f, Re z and Im z are
+    independent real screens with covariance :math:`\sum \sigma^2 \cos(2\pi
+    \mathbf f\cdot\Delta\mathbf x)`: each complex FFT yields two screens.
+
+    Generated on the CPU in float64, in batches of about ``_BATCH_ELEMENTS``
+    elements; the result depends only on (count, ny, nx, dx, r0, L0) and the
+    generator state.
+
+    Returns:
+        screens [count, ny, nx], float64, CPU.
+    """
+    var_main, fx_sub, fy_sub, var_sub = _screen_spectrum(ny, nx, dx, r0, L0)
+    # Real amplitudes scale the real and imaginary noise separately: a
+    # complex-by-complex product would cost several times more.
+    amp_main = var_main.sqrt()
+    amp_sub = var_sub.sqrt()
+    two_pi_i = 2j * math.pi
+    # The subharmonic sum is separable: e^{2 pi i (fx x + fy y)} = ex(x) ey(y).
+    ex = torch.exp(two_pi_i * fx_sub[:, None] * (torch.arange(nx, dtype=torch.float64) * dx))  # [24, nx]
+    ey = torch.exp(two_pi_i * fy_sub[:, None] * (torch.arange(ny, dtype=torch.float64) * dx))  # [24, ny]
+
+    n_complex = (count + 1) // 2
+    per_batch = max(1, _BATCH_ELEMENTS // (ny * nx))
+    out = torch.empty(2 * n_complex, ny, nx, dtype=torch.float64)
+    for start in range(0, n_complex, per_batch):
+        b = min(per_batch, n_complex - start)
+        field = torch.fft.fft2(torch.complex(
+            torch.randn(b, ny, nx, generator=generator, dtype=torch.float64).mul_(amp_main),
+            torch.randn(b, ny, nx, generator=generator, dtype=torch.float64).mul_(amp_main)))
+        c_sub = torch.complex(
+            torch.randn(b, amp_sub.numel(), generator=generator, dtype=torch.float64).mul_(amp_sub),
+            torch.randn(b, amp_sub.numel(), generator=generator, dtype=torch.float64).mul_(amp_sub))
+        field += (c_sub[:, :, None] * ey[None]).transpose(1, 2) @ ex
+        out[start:start + b] = field.real
+        out[n_complex + start:n_complex + start + b] = field.imag
+    return out[:count]
+
+
+def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: int, seed: int,
+                       device="cpu", dtype: torch.dtype = torch.float64, oversample: float = 2) -> torch.Tensor:
+    r"""Independent square Von Karman phase screens (rad), [count, n, n].
+
+    Drawn like the initial layers of :class:`FrozenFlowAtmosphere`: an FFT
+    screen on a periodic grid of ``N = fft_size(ceil(oversample * n))`` pixels
+    per side plus 3 levels of Lane et al. (1992) / Johansson & Gavel (1994)
+    subharmonics, cropped to its first n x n pixels.  Covariance of the
+    generator (see :func:`_von_karman_rect_screens`):
+    :math:`E[\phi(\mathbf x)\phi(\mathbf x + \Delta)] = \sum_{\mathbf k}
+    W(f_{\mathbf k})\Delta f^2 \cos(2\pi \mathbf f_{\mathbf k}\cdot\Delta)`.
+
+    Generated on the CPU in float64 with ``torch.Generator().manual_seed(seed)``
+    (same arguments and seed -> identical screens on every device), then
+    moved to ``device`` / ``dtype``.
+
+    Args:
+        n: pixels per side.
+        pixel_scale: pixel size (m).
+        r0: Fried parameter (m).
+        L0: outer scale (m).
+        count: number of screens.
+        seed: random seed.
+        device, dtype: of the returned tensor.
+        oversample: generation grid side / n (>= 1); 2 keeps the periodic
+            image of the crop one crop-width away.
+
+    Returns:
+        [count, n, n] tensor.
+    """
+    n = _require_int("n", n, 1)
+    count = _require_int("count", count, 1)
+    seed = _require_int("seed", seed, 0)
+    pixel_scale = _require_positive("pixel_scale", pixel_scale)
+    r0 = _require_positive("r0", r0)
+    L0 = _require_positive("L0", L0)
+    if _require_positive("oversample", oversample) < 1:
+        raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+    size = fft_size(math.ceil(oversample * n))
+    generator = torch.Generator().manual_seed(seed)
+    screens = _von_karman_rect_screens(count, size, size, pixel_scale, r0, L0, generator)
+    return screens[:, :n, :n].to(device=device, dtype=dtype).contiguous()
+
+
+def _layer_size(n_pix: int, oversample) -> int:
+    """Side M of a stored layer: oversample * n_pix, and room for the window plus its bilinear neighbour."""
+    if _require_positive("oversample", oversample) < 1:
+        raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+    return max(math.ceil(oversample * n_pix), n_pix + 2)
+
+
+def _pixel_velocity(step_px: float, direction_deg: float) -> tuple[float, float]:
+    """(row, col) displacement of the pattern per frame (pixels) at wind scale 1."""
+    theta = math.radians(direction_deg)
+    # cos(90 deg) = 6e-17, not 0: such round-off would make a layer extrude along an axis it never moves on.
+    return tuple(0.0 if abs(c) < 1e-12 else step_px * c for c in (math.sin(theta), math.cos(theta)))
+
+
+def _extrusion_stencil(size: int) -> np.ndarray:
+    """Stencil (u, v) [s, 2] of a new line of ``size`` pixels: u >= 1 lines back, v along the edge.
+
+    The two nearest lines in full, then lines u = 1 + 2^k (k >= 1, u < size)
+    sampled every ``_FAR_SPACING`` * 2^k pixels and at the last pixel: the
+    further back, the sparser, so s ~ (2 + 1 / _FAR_SPACING) size points
+    still reach the whole stored screen and carry its large scales.
+    """
+    lines = [np.stack([np.full(size, u), np.arange(size)], axis=1) for u in (1, 2)]
+    k = 1
+    while 1 + 2**k < size:
+        v = np.unique(np.append(np.arange(0, size, _FAR_SPACING * 2**k), size - 1))
+        lines.append(np.stack([np.full(v.size, 1 + 2**k), v], axis=1))
+        k += 1
+    return np.concatenate(lines)
+
+
+@functools.lru_cache(maxsize=4)
+def _extrusion_operators(size: int, pixel_scale: float, L0: float):
+    r"""Stencil and extrusion matrices of a new line of ``size`` pixels, at r0 = 1 m.
+
+    .. math::
+        C_{ZZ} = L L^T,\quad W = L^{-1} C_{ZX}\ [s, M],\quad
+        A^T = L^{-T} W\ [s, M],\quad
+        B = \mathrm{chol}(C_{XX} - W^T W)\ [M, M]
+
+    i.e. A = C_XZ C_ZZ^{-1} and B B^T = C_XX - A C_ZX, for X the new line
+    (u = 0, v = 0..M-1) and Z the stencil of :func:`_extrusion_stencil`.
+    Every covariance is a lookup in a table of B(pixel_scale * hypot(du, dv))
+    over the few line offsets du that occur and all dv, so only about
+    (number of stencil lines)^2 / 2 x M Bessel functions are evaluated.
+    B scales as r0^{-5/6}.
+
+    Returns:
+        stencil [s, 2] (int64 numpy), A [M, s] and B [M, M] (float64, CPU).
+    """
+    stencil = _extrusion_stencil(size)
+    points = np.concatenate([np.stack([np.zeros(size, dtype=np.int64), np.arange(size)], axis=1), stencil])
+    lines, line_of = np.unique(points[:, 0], return_inverse=True)
+    offsets, offset_of = np.unique(np.abs(lines[:, None] - lines[None, :]), return_inverse=True)
+    offset_of = offset_of.reshape(len(lines), len(lines))
+    table = von_karman_covariance(pixel_scale * np.hypot(offsets[:, None], np.arange(size)[None, :]), 1.0, L0)
+    v = points[:, 1]
+    flat = offset_of[line_of[:, None], line_of[None, :]] * size + np.abs(v[:, None] - v[None, :])
+    cov = torch.from_numpy(table.ravel()[flat])
+    del flat
+    c_xx, c_zx, c_zz = cov[:size, :size], cov[size:, :size], cov[size:, size:]
+    chol = torch.linalg.cholesky(c_zz)
+    w = torch.linalg.solve_triangular(chol, c_zx, upper=False)
+    a_t = torch.linalg.solve_triangular(chol.T, w, upper=True)
+    b = torch.linalg.cholesky(c_xx - w.T @ w)
+    return stencil, a_t.T, b
+
+
+def _stencil_flat_indices(stencil: np.ndarray, size: int) -> dict:
+    """Flat offsets [s] (int64) of the stencil in a doubled ring, from logical pixel (0, 0), per (axis, toward).
+
+    Logical (i, j) is at flat i * 2 size + j; the stencil of a line added at
+    the front is mirrored (front at the end) or transposed (columns).
+    """
+    u, v = torch.from_numpy(stencil[:, 0]), torch.from_numpy(stencil[:, 1])
+    back = {-1: u - 1, 1: size - u}
+    return {(axis, toward): (i * 2 * size + j)
+            for toward, depth in back.items()
+            for axis, (i, j) in ((0, (depth, v)), (1, (v, depth)))}
+
+
+def ramp_progress(k: int, at_step: int, ramp_steps: int) -> float:
+    """Progress a(k) in [0, 1] of a scheduled change: [k >= at_step] for ramp_steps = 0, else
+    clip((k - at_step) / ramp_steps, 0, 1); a quantity q moves as q_0 + a(k) (q_1 - q_0)."""
+    if ramp_steps == 0:
+        return float(k >= at_step)
+    return min(max((k - at_step) / ramp_steps, 0.0), 1.0)
+
+
+def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float32,
+                     oversample: float = _OVERSAMPLE, transients: bool = True) -> int:
+    r"""Bytes that a :class:`FrozenFlowAtmosphere` allocates, whatever the number of frames.
+
+    .. math::
+        \underbrace{L (4 M^2 + n_b M)\,e}_{\text{layers}}
+        + \underbrace{(M s + M^2)\,e + 4 \cdot 8 s}_{A,\ B,\ \text{stencils}}
+        + \underbrace{8 (M s + M^2)}_{\text{cached float64 } A, B}
+        + \max(\text{build}) + \text{frame}
+
+    with M the stored side, s the stencil size, L = ``n_layers``, n_b =
+    ``_NOISE_BLOCK`` and e the element size of ``dtype``.  The first two
+    terms are the tensors the atmosphere keeps on its device; the others
+    (``transients=True``) are host or passing: the float64 CPU copies of A
+    and B that the operator cache keeps, the larger of the two build peaks
+    (float64, CPU: the covariance lookups and factors of the extrusion
+    matrices, or the FFT generator of the initial screens on its
+    ``fft_size(2 M)`` grid), and a frame's temporaries.
+
+    Args:
+        n_pix: pupil pixels per side.
+        n_layers: number of layers.
+        dtype: of the layers.
+        oversample: as for :class:`FrozenFlowAtmosphere`.
+        transients: include the host and passing bytes (False: only the
+            tensors kept on the device).
+
+    Returns:
+        Estimated bytes, int.
+    """
+    size = _layer_size(_require_int("n_pix", n_pix, 1), oversample)
+    n_layers = _require_int("n_layers", n_layers, 1)
+    e = torch.empty(0, dtype=dtype).element_size()
+    s = len(_extrusion_stencil(size))
+    kept = n_layers * (4 * size + _NOISE_BLOCK) * size * e + (size * s + size * size) * e + 4 * 8 * s
+    if not transients:
+        return kept
+    cached = 8 * (size * s + size * size)
+    # Three int64 index planes and the float64 lookup over (s + M)^2 pairs, then the factors.
+    operators = 8 * (4 * (s + size) ** 2 + s * s + 3 * s * size + 3 * size * size)
+    grid = fft_size(2 * size)
+    pairs = (n_layers + 1) // 2
+    batch = min(max(1, _BATCH_ELEMENTS // (grid * grid)), pairs)
+    # Spectrum and amplitudes, the float64 output, per batch two float64 noise planes and three complex128 ones.
+    initial = 8 * grid * grid * (4 + 2 * pairs + batch * (2 + 3 * 2))
+    frame = e * (3 * n_pix * n_pix + n_pix + s + 2 * size + _NOISE_BLOCK * size)
+    return kept + cached + max(operators, initial) + frame
+
+
+class _StreamedLayer:
+    r"""One infinite layer: a ``size`` x ``size`` screen stored as a doubled ring.
+
+    Logical pixel (i, j) of the stored screen, i, j in [0, size), is global
+    layer pixel (base_y + i, base_x + j) and lives at physical
+    ``(ring_y + i, ring_x + j)`` of ``screen`` [2 size, 2 size], which holds
+    each pixel four times (at +0 / +size on each axis).  Any logical block of
+    at most ``size`` pixels per side is then one strided view, and dropping
+    the back line to make room for a new front line only moves a ring offset.
+
+    The innovations B b of the next ``_NOISE_BLOCK`` lines are drawn in one
+    product, from the layer's own CPU generator.
+    """
+
+    def __init__(self, initial: torch.Tensor, base, toward, noise: torch.Generator):
+        size = initial.shape[0]
+        self.size = size
+        self.screen = initial.new_empty(2 * size, 2 * size)
+        self.screen[:size, :size] = initial
+        self.screen[size:, :size] = initial
+        self.screen[:, size:] = self.screen[:, :size]
+        self.base = list(base)
+        self.ring = [0, 0]
+        self.toward = toward
+        self.noise = noise
+        self.innovations = initial.new_empty(_NOISE_BLOCK, size)
+        self.used = _NOISE_BLOCK
+
+    def extrude(self, axis: int, a: torch.Tensor, b: torch.Tensor, stencil: torch.Tensor) -> None:
+        r"""Add X = A Z + B b as the new front row (axis 0) or column (axis 1), dropping the back one.
+
+        Args:
+            axis: 0 for a row, 1 for a column.
+            a: A [M, s]; b: B [M, M] (lower triangular).
+            stencil: flat offsets [s] of Z from logical pixel (0, 0) for this axis and sign.
+        """
+        if self.used == _NOISE_BLOCK:
+            # Drawn on the CPU in float64, so that every device extrudes the same lines (to rounding);
+            # the copy is queued without waiting for the device.
+            white = torch.randn(_NOISE_BLOCK, self.size, generator=self.noise, dtype=torch.float64)
+            white = white.to(device=self.screen.device, dtype=self.screen.dtype, non_blocking=True)
+            torch.mm(white, b.T, out=self.innovations)
+            self.used = 0
+        size = self.size
+        start = self.ring[0] * 2 * size + self.ring[1]
+        line = torch.addmv(self.innovations[self.used], a, torch.take(self.screen.view(-1)[start:], stencil))
+        self.used += 1
+        if self.toward[axis] < 0:
+            self.ring[axis] = (self.ring[axis] - 1) % size
+            self.base[axis] -= 1
+            slot = self.ring[axis]
+        else:
+            slot = self.ring[axis]
+            self.ring[axis] = (slot + 1) % size
+            self.base[axis] += 1
+        # Physical lines slot and slot + size, each two copies of the ring shifted by the other axis' offset.
+        lines = (self.screen if axis == 0 else self.screen.T)[slot::size].view(2, 2, size)
+        lines.copy_(torch.roll(line, self.ring[1 - axis]))
+
+    def window(self, top: int, left: int, rows: int, cols: int) -> torch.Tensor:
+        """View of the global block [top, top + rows) x [left, left + cols), inside the stored screen."""
+        i = self.ring[0] + top - self.base[0]
+        j = self.ring[1] + left - self.base[1]
+        return self.screen[i:i + rows, j:j + cols]
+
+
+class FrozenFlowAtmosphere:
+    r"""Multi-layer Taylor frozen-flow Von Karman turbulence on infinite, streamed layers.
+
+    Each layer l is an endless static Von Karman screen translated by the
+    wind (Taylor's hypothesis).  The pupil phase at frame k is
+
+    .. math::
+        \phi_k(\mathbf x) = \Big(\frac{r_0(k)}{r_{0,s}}\Big)^{-5/6}
+            \sum_l \sqrt{c_l}\; S_l\big(\mathbf x - \mathbf p_l(k)\big),\qquad
+        \mathbf p_l(k) = \mathbf v_l\, \Delta t \sum_{j<k} s(j)
+
+    with :math:`c_l` the Cn2 fractions, :math:`S_l` screens drawn at
+    :math:`r_{0,s}` = the initial ``r0``, :math:`\mathbf v_l = v_l(\cos\theta_l,
+    \sin\theta_l)` (``directions_deg`` measured from +x towards +y; the
+    pattern moves along +v), and s(j) the wind scale of frame j.  The
+    position is the running integral of the velocity, so a change of wind
+    never makes the pattern jump.  Sub-pixel positions are read with
+    bilinear interpolation between the four neighbouring pixels.
+
+    Streaming (Assémat, Wilson & Gendron 2006, "Method for simulating
+    infinitely long and non stationary phase screens with optimized memory
+    storage", Opt. Express 14, 988): each layer stores only an M x M screen,
+    ``M = max(ceil(oversample * n_pix), n_pix + 2)`` (the window and its
+    bilinear neighbour), whatever the number of frames.  The initial screens
+    are FFT + subharmonic screens (Lane et al. 1992, Waves Random Media 2,
+    209; Johansson & Gavel 1994, Proc. SPIE 2200, 372) cropped from periodic
+    grids of ``fft_size(2 M)`` pixels, all drawn in one call from a CPU
+    generator seeded with ``seed``, as :func:`von_karman_screens` draws them.
+    Whenever a window would leave its stored screen, a new front row (motion
+    along y) or column (along x) of M pixels is extruded and the back one
+    dropped, one line at a time (several in a frame for a layer moving more
+    than a pixel per frame):
+
+    .. math::
+        X = A Z + B b,\qquad A = C_{XZ} C_{ZZ}^{-1}\ [M, s],\qquad
+        B B^T = C_{XX} - A C_{ZX}\ [M, M],\qquad b \sim N(0, I_M)
+
+    with X [M] the new line, Z [s] the stored stencil pixels and the C blocks
+    the Von Karman covariance (:func:`von_karman_covariance`) between them.
+    The stencil (Assémat's shape, :func:`_extrusion_stencil`) holds the two
+    lines next to the new one in full and, u = 1 + 2^k lines back (k >= 1,
+    up to M - 1), one pixel in ``_FAR_SPACING`` * 2^k and the last: s ~ 2.5 M.
+    A and B depend only on (pixel scale, M, L0), B scales as
+    :math:`r_{0,s}^{-5/6}`: they are computed once per configuration in
+    float64 on the CPU and serve every layer, both axes and both signs of
+    motion (the stencil is mirrored or transposed instead).  Each layer draws
+    its line noise b from its own CPU generator seeded from (seed, layer), in
+    float64, ``_NOISE_BLOCK`` lines at a time: frame k depends on the seed
+    only (every device gives the same frames to rounding), never on how many
+    frames are asked for.
+
+    Non-stationary schedule (``schedule=None`` for stationary turbulence):
+    a dict with keys
+
+    * ``at_step`` (int >= 0, required): first frame of the change;
+    * ``r0`` (float or None = unchanged): the new Fried parameter;
+    * ``wind_scale`` (float >= 0 or None = 1): multiplier on all speeds;
+    * ``ramp_steps`` (int >= 0, default 0): 0 is a step change at ``at_step``;
+      otherwise r0 and the wind scale move linearly from their initial to
+      their new values between frames ``at_step`` and ``at_step + ramp_steps``.
+
+    i.e. with :math:`a = \mathrm{clip}((k - k_0)/n_r, 0, 1)` (a = [k >= k_0]
+    for n_r = 0): :math:`r_0(k) = r_0 + a (r_0' - r_0)`,
+    :math:`s(k) = 1 + a (s' - 1)`.
+
+    .. note::
+        * Extrusion is a Markov approximation: a new line sees the screen
+          only through its stencil.  The far stencil lines keep the low
+          orders: in the exact stationary covariance of the recursion (8 m
+          in 24 and 40 px) the tilt variance is low by 0.25-0.34 %, the
+          piston-removed variance by 0.05-0.17 % and the structure function
+          within 0.65 % at 1-20 px, against 1-1.2 % of tilt lost and +2.6-4.4 %
+          at 10 px without the far lines (12 % lost with one full line).
+          Sampled over 24 km at 5 cm (8 m pupil, 6000 frames 4 m apart,
+          standard errors from 80 m blocks): piston-removed variance
+          1.001 +- 0.010 of the theory's 21.80 rad^2, tilt 1.006 +- 0.016
+          of Noll's; structure function at 1/2/5/10/30/60 px 1.001/1.001/
+          1.006/1.003/1.001/1.001 across the extruded lines (+- 0.001 to
+          0.010) and 0.999/0.999/0.998/0.996/0.990/0.989 along them
+          (+- 0.001 to 0.011).  These hold for L0 = 25 m; the stencil reaches
+          only M pixels back, so an outer scale much larger than the stored
+          screen (Assémat's known limit) leaves more low-order power to the
+          Markov chain and is not verified here.
+        * Extruded pixels are point samples of the covariance, so the
+          structure function at 1-2 pixels is exact there, while the
+          initial FFT screen cuts the PSD at Nyquist (-9 % at 1 px) until the
+          window has left it (M pixels of travel).  Bilinear interpolation
+          low-passes frames read at fractional positions, so the structure
+          function at 1-2 pixels is low and fluctuates with the sub-pixel
+          phase of the motion.
+        * Changing r0 rescales the whole screen (exact, since L0 is fixed);
+          the layers' pattern itself is not redrawn.
+        * Memory is constant in the run length (:func:`atmosphere_bytes`):
+          4 M^2 pixels per layer (the doubled ring of
+          :class:`_StreamedLayer`), A and B, and float64 build transients
+          on the CPU.
+
+    Args:
+        n_pix: pupil pixels per side.
+        pixel_scale: pixel size (m).
+        r0: initial Fried parameter (m) at 1.654 um.
+        L0: outer scale (m).
+        speeds: wind speed per layer (m/s, >= 0).
+        directions_deg: wind direction per layer (degrees).
+        fractions: Cn2 fraction per layer (>= 0, summing to 1 within 1e-6).
+        dt: frame period (s).
+        seed: random seed of the layers.
+        device, dtype: of the layers and of the frames (real floating dtype).
+        schedule: None or the dict described above.
+        oversample: stored layer side / n_pix (>= 1).
+    """
+
+    _SCHEDULE_KEYS = ("at_step", "r0", "wind_scale", "ramp_steps")
+
+    def __init__(self, n_pix: int, pixel_scale: float, r0: float, L0: float, speeds, directions_deg,
+                 fractions, dt: float, seed: int, device="cpu", dtype: torch.dtype = torch.float64,
+                 schedule: dict | None = None, oversample: float = _OVERSAMPLE):
+        self.n_pix = _require_int("n_pix", n_pix, 1)
+        self.pixel_scale = _require_positive("pixel_scale", pixel_scale)
+        self._r0 = _require_positive("r0", r0)
+        self.L0 = _require_positive("L0", L0)
+        self.dt = _require_positive("dt", dt)
+        self.seed = _require_int("seed", seed, 0)
+        self.size = _layer_size(self.n_pix, oversample)
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a real floating torch dtype, got {dtype!r}")
+        self.device = torch.device(device)
+        self.dtype = dtype
+
+        self.speeds = tuple(float(v) for v in speeds)
+        self.directions_deg = tuple(float(d) for d in directions_deg)
+        self.fractions = tuple(float(c) for c in fractions)
+        n_layers = len(self.speeds)
+        if n_layers == 0:
+            raise ValueError("speeds must list at least one layer")
+        if len(self.directions_deg) != n_layers:
+            raise ValueError(f"directions_deg has {len(self.directions_deg)} entries, speeds has {n_layers}")
+        if len(self.fractions) != n_layers:
+            raise ValueError(f"fractions has {len(self.fractions)} entries, speeds has {n_layers}")
+        if any(not math.isfinite(v) or v < 0 for v in self.speeds):
+            raise ValueError(f"speeds must be finite and >= 0, got {self.speeds}")
+        if any(not math.isfinite(d) for d in self.directions_deg):
+            raise ValueError(f"directions_deg must be finite, got {self.directions_deg}")
+        if any(not math.isfinite(c) or c < 0 for c in self.fractions):
+            raise ValueError(f"fractions must be >= 0, got {self.fractions}")
+        if abs(sum(self.fractions) - 1.0) > 1e-6:
+            raise ValueError(f"fractions must sum to 1 within 1e-6, got sum {sum(self.fractions)!r}")
+        self.schedule = self._check_schedule(schedule)
+
+        self._velocity = [_pixel_velocity(v * self.dt / self.pixel_scale, d)
+                          for v, d in zip(self.speeds, self.directions_deg)]
+        self._weights = [math.sqrt(c) for c in self.fractions]
+        stencil, a, b = _extrusion_operators(self.size, self.pixel_scale, self.L0)
+        self._a = a.to(device=self.device, dtype=dtype)
+        self._b = (b * self._r0 ** (-5.0 / 6.0)).to(device=self.device, dtype=dtype)
+        self._stencil = {key: flat.to(self.device) for key, flat in _stencil_flat_indices(stencil, self.size).items()}
+        self._build_layers()
+
+    def _build_layers(self) -> None:
+        """Initial state: frame 0, the initial screens drawn from ``seed``, the line noise from (seed, layer)."""
+        n, size = self.n_pix, self.size
+        grid = fft_size(2 * size)
+        initial = _von_karman_rect_screens(len(self._velocity), grid, grid, self.pixel_scale, self._r0, self.L0,
+                                           torch.Generator().manual_seed(self.seed))
+        self._layers = []
+        for l, velocity in enumerate(self._velocity):
+            # The window moves along -v over the pattern; it starts at the edge it moves towards.
+            toward = [-int(np.sign(c)) for c in velocity]
+            base = [0 if t < 0 else n + 1 - size if t > 0 else -((size - n - 1) // 2) for t in toward]
+            noise_seed = int(np.random.SeedSequence([self.seed, l]).generate_state(1)[0])
+            noise = torch.Generator().manual_seed(noise_seed)
+            screen = initial[l, :size, :size].to(device=self.device, dtype=self.dtype)
+            self._layers.append(_StreamedLayer(screen, base, toward, noise))
+        self._path = 0.0
+        self._k = 0
+
+    def _check_schedule(self, schedule):
+        if schedule is None:
+            return None
+        if not isinstance(schedule, dict):
+            raise ValueError(f"schedule must be None or a dict, got {type(schedule).__name__}")
+        unknown = set(schedule) - set(self._SCHEDULE_KEYS)
+        if unknown:
+            raise ValueError(f"schedule has unknown keys {sorted(unknown)}; allowed: {self._SCHEDULE_KEYS}")
+        if "at_step" not in schedule:
+            raise ValueError("schedule['at_step'] is required")
+        r0_new = schedule.get("r0")
+        wind = schedule.get("wind_scale")
+        if wind is not None and (not isinstance(wind, Real) or not math.isfinite(wind) or wind < 0):
+            raise ValueError(f"schedule['wind_scale'] must be >= 0 or None, got {wind!r}")
+        return {
+            "at_step": _require_int("schedule['at_step']", schedule["at_step"], 0),
+            "r0": self._r0 if r0_new is None else _require_positive("schedule['r0']", r0_new),
+            "wind_scale": 1.0 if wind is None else float(wind),
+            "ramp_steps": _require_int("schedule['ramp_steps']", schedule.get("ramp_steps", 0), 0),
+        }
+
+    def _ramp(self, k: int) -> float:
+        """Progress a(k) in [0, 1] of the scheduled change at frame k."""
+        s = self.schedule
+        return 0.0 if s is None else ramp_progress(k, s["at_step"], s["ramp_steps"])
+
+    def _wind_scale(self, k: int) -> float:
+        target = 1.0 if self.schedule is None else self.schedule["wind_scale"]
+        return 1.0 + self._ramp(k) * (target - 1.0)
+
+    def _r0_at(self, k: int) -> float:
+        target = self._r0 if self.schedule is None else self.schedule["r0"]
+        return self._r0 + self._ramp(k) * (target - self._r0)
+
+    @property
+    def r0(self) -> float:
+        """Initial Fried parameter (m), the one the layer screens were drawn at."""
+        return self._r0
+
+    @property
+    def k(self) -> int:
+        """Number of frames produced since construction or the last :meth:`reset`."""
+        return self._k
+
+    def params(self, k: int) -> dict:
+        """Turbulence parameters at frame k: ``dict(r0=r0(k), wind_scale=s(k))``."""
+        k = _require_int("k", k, 0)
+        return {"r0": self._r0_at(k), "wind_scale": self._wind_scale(k)}
+
+    def reset(self) -> None:
+        """Return to frame 0: re-seed and rebuild the initial layers, so the frames replay exactly."""
+        if self._k > 0:
+            self._build_layers()
+
+    def _window_origins(self):
+        """Global (row, col) of each layer's window origin at the current position, [layer][2] floats."""
+        return [(-vy * self._path, -vx * self._path) for vy, vx in self._velocity]
+
+    def _extrude_to(self, origins) -> None:
+        """Extrude lines until every window, origin to origin + n_pix (inclusive), is stored."""
+        n, size = self.n_pix, self.size
+        for layer, o in zip(self._layers, origins):
+            for axis in (0, 1):
+                toward, base = layer.toward[axis], layer.base[axis]
+                due = (base - math.floor(o[axis]) if toward < 0 else
+                       math.floor(o[axis]) + n - (base + size - 1) if toward > 0 else 0)
+                for _ in range(due):
+                    layer.extrude(axis, self._a, self._b, self._stencil[axis, toward])
+
+    def step(self) -> torch.Tensor:
+        r"""Phase of the current frame, then advance by one frame.
+
+        .. math::
+            \phi_k = (r_0(k)/r_{0,s})^{-5/6} \sum_l \sqrt{c_l}\,
+                \mathrm{bilinear}(S_l, \mathbf o_l(k))
+
+        where :math:`\mathbf o_l(k) = -\mathbf p_l(k)` (pixels) is the window
+        origin on layer l; lines are extruded first where the window needs them.
+
+        Returns:
+            phi_k [n_pix, n_pix] (rad) on ``device`` in ``dtype``.
+        """
+        k, n = self._k, self.n_pix
+        origins = self._window_origins()
+        self._extrude_to(origins)
+        gain = (self._r0_at(k) / self._r0) ** (-5.0 / 6.0)
+        phi = torch.zeros(n, n, device=self.device, dtype=self.dtype)
+        for layer, weight, (oy, ox) in zip(self._layers, self._weights, origins):
+            iy, ix = math.floor(oy), math.floor(ox)
+            block = layer.window(iy, ix, n + 1, n + 1)
+            along_x = torch.lerp(block[:, :-1], block[:, 1:], ox - ix)
+            phi.add_(torch.lerp(along_x[:-1], along_x[1:], oy - iy), alpha=weight * gain)
+        self._path += self._wind_scale(k)
+        self._k = k + 1
+        return phi

@@ -1,0 +1,353 @@
+"""The config boundary: one typed schema per Hydra config group, registered in the ConfigStore.
+
+Each field is declared once, in the schema of its group (here for telescope, atmosphere, wfs, dm, sim and model;
+in its law's module for the controller group, see :data:`aotorch.controllers.CONTROLLERS`), with its type and
+range. Hydra composes the YAML presets of ``conf/`` against these schemas, so unknown keys and wrong types stop at
+composition; :func:`parse_config` turns the composed config into dataclass instances and checks every range and
+cross-group constraint. Every error a user can make is a :class:`ConfigError` whose one line names the field;
+``python -m aotorch`` prints it as ``aotorch: error: <field>: <what is allowed, what was given>`` and exits 2.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Any, List, Mapping, Optional
+
+import torch
+from hydra.core.config_store import ConfigStore
+from hydra.errors import HydraException
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
+
+from .controllers import CONTROLLERS
+from .samplers import SAMPLER_METHODS
+from .schema import ConfigError, bounded, check_ranges, described, field_docs, one_of, validate
+from .system import DM_FITS
+from .turbulence_model import DRIVING_NOISE, TurbulencePrior
+from .wfs import WFS_MODELS
+
+CONF_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
+
+
+@dataclass
+class TelescopeConfig:
+    """``telescope=8m|16m|40m``: the pupil, the Shack-Hartmann and the presets of the laws on this telescope."""
+
+    name: str = described("custom", doc="preset name (run directory, summary)")
+    diameter: float = bounded(MISSING, 0, 100, lo_open=True, doc="telescope diameter (m)")
+    n_subaps: int = bounded(MISSING, 2, 1000, doc="Shack-Hartmann subapertures per side")
+    pixels_per_subap: int = bounded(10, 2, 64, doc="phase pixels per subaperture side")
+    transmission_threshold: float = bounded(0.5, 0, 1, lo_open=True,
+                                            doc="minimum illuminated fraction of a valid subaperture")
+    domains_per_side: Optional[int] = bounded(None, 1, 1000, doc="LETKF preset: estimation domains per side")
+    domain_margin: Optional[int] = bounded(None, 0, 1000, doc="LETKF preset: observation margin (subapertures)")
+    domain_min_actuators: Optional[int] = bounded(None, 1, 1_000_000,
+                                                  doc="LETKF preset: smaller domains merge into a neighbour")
+    dm_fit: Optional[str] = one_of(None, DM_FITS, doc="preset of dm.fit on this telescope (null: interpolate)")
+
+
+@dataclass
+class ChangeConfig:
+    """``atmosphere.change``: from frame ``at_step`` r0 and/or the wind speeds change (a ramp over ramp_steps)."""
+
+    at_step: int = bounded(MISSING, 0, 10**12, doc="first frame of the change")
+    r0: Optional[float] = bounded(None, 0.01, 100, doc="new Fried parameter (m); null: unchanged")
+    wind_scale: Optional[float] = bounded(None, 0, 100, lo_open=True, doc="multiplier on all speeds; null: 1")
+    ramp_steps: int = bounded(0, 0, 10**12, doc="0: a step; else a linear ramp over this many frames")
+    noise_variance: Optional[float] = bounded(None, 0, 10_000, doc="new WFS noise variance (rad^2 per slope; a guide "
+                                                                   "star flux change); null: unchanged")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        if self.r0 is None and self.wind_scale is None and self.noise_variance is None:
+            return [("atmosphere.change", "sets none of r0, wind_scale, noise_variance")]
+        return []
+
+
+@dataclass
+class AtmosphereConfig:
+    """``atmosphere=paper``: Von Karman frozen-flow layers at the science wavelength."""
+
+    name: str = described("custom", doc="preset name")
+    r0: float = bounded(MISSING, 0.01, 100, doc="Fried parameter (m) at the wavelength below")
+    L0: float = bounded(MISSING, 0.1, 10_000, doc="outer scale (m)")
+    wavelength: float = bounded(1.654e-6, 1e-8, 1e-3, doc="WFS and science wavelength (m)")
+    speeds: List[float] = bounded(None, 0, 200, factory=lambda: [MISSING], doc="wind speed per layer (m/s)")
+    directions: List[float] = bounded(None, -360, 360, factory=lambda: [MISSING],
+                                      doc="wind direction per layer (deg from +x)")
+    fractions: List[float] = bounded(None, 0, 1, factory=lambda: [MISSING], doc="relative Cn2 per layer")
+    frequency: float = bounded(500.0, 1, 100_000, doc="loop frame rate (Hz)")
+    change: Optional[ChangeConfig] = described(None, doc="non-stationary event (experiment=nonstationary)")
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.frequency
+
+    def check(self, run) -> list[tuple[str, str]]:
+        n = len(self.speeds)
+        out = [(f"atmosphere.{key}", f"must have one entry per layer ({n}), got {len(getattr(self, key))}")
+               for key in ("directions", "fractions") if len(getattr(self, key)) != n]
+        if n == 0:
+            out.append(("atmosphere.speeds", "must list at least one layer"))
+        if abs(sum(self.fractions) - 1) >= 1e-6:
+            out.append(("atmosphere.fractions", f"must sum to 1, got {list(self.fractions)}"))
+        return out
+
+    def prior(self) -> TurbulencePrior:
+        """The configured turbulence, as the turbulence model is told it."""
+        return TurbulencePrior(self.r0, self.L0, tuple(self.speeds), tuple(self.directions), tuple(self.fractions),
+                               self.dt)
+
+
+@dataclass
+class WFSConfig:
+    """``wfs``: the Shack-Hartmann measurement model and its noise."""
+
+    noise_variance: float = bounded(0.1, 0, 10_000, doc="rad^2 per slope (noise=low|mid|high: 0.01 / 0.1 / 1)")
+    model: str = one_of("fried", WFS_MODELS, doc="fried: corner-phase differences (the paper's D) | gradient: "
+                                                 "mean pixel gradient")
+
+
+@dataclass
+class DMConfig:
+    """``dm``: Gaussian influence functions and the fit of the estimated phase."""
+
+    coupling: float = bounded(0.3, 0, 1, lo_open=True, hi_open=True, doc="influence at the neighbouring actuator")
+    fit: Optional[str] = one_of("${telescope.dm_fit}", DM_FITS, doc="phase at actuators -> commands (null: "
+                                                                    "interpolate)")
+
+
+@dataclass
+class ModelConfig:
+    """``model=frozen_flow|ar1``: the turbulence model the KF, ETKF and LETKF share (built once per run)."""
+
+    driving_noise: str = one_of("frozen_flow", DRIVING_NOISE, doc="Q: the paper's ar1 or frozen_flow increments")
+    ar1: float = bounded(0.999, 0, 1, lo_open=True, hi_open=True, doc="AR1 coefficient a")
+    horizon: int = bounded(20, 1, 100_000, doc="frozen_flow: frames whose increments Q matches")
+    sampler: str = one_of("auto", SAMPLER_METHODS, doc="exact sampler of Sigma_phi and Q (same covariance)")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        if not CONTROLLERS[run.controller.name].cls.needs_model:
+            return []                      # a law without a turbulence model never builds it
+        atm = run.atmosphere
+        if self.driving_noise == "frozen_flow" and not any(v * f > 0 for v, f in zip(atm.speeds, atm.fractions)):
+            return [("model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a "
+                                            "fraction > 0); a static atmosphere has Q = 0: use model=ar1")]
+        return []
+
+
+@dataclass
+class ProfilerConfig:
+    """``profiler=oracle|estimated``: how the laws learn the turbulence parameters (r0, wind scale, WFS noise)."""
+
+    name: str = one_of("oracle", ("oracle", "estimated"),
+                       doc="oracle: the simulator's true parameters (a baseline) | estimated: from the POL slopes")
+    window: int = bounded(500, 10, 10**6, doc="estimated: forgetting time of the slope statistics (frames)")
+    interval: int = bounded(100, 1, 10**6, doc="estimated: frames between estimates")
+    warmup: int = bounded(500, 1, 10**9, doc="estimated: frames before the first estimate reaches the law")
+    tolerance: float = bounded(0.02, 0, 10, doc="estimated: relative change of an estimate that is reported")
+    lags: Optional[int] = bounded(None, 3, 10_000, doc="estimated: largest slope lag (null: from the layer profile)")
+
+
+@dataclass
+class SimConfig:
+    """``sim``: run length, seeds, numerics and output."""
+
+    steps: int = bounded(1000, 0, 10**9, doc="frames at the frame rate (0: build the system, write the geometry)")
+    burn_in: int = bounded(200, 0, 10**9, doc="frames excluded from the averages")
+    seed: int = bounded(0, 0, 2**32 - 1, doc="seed of the turbulence, the noise and the ensembles")
+    device: str = one_of("cpu", ("cpu", "cuda", "auto"), doc="where the tensors live")
+    dtype: str = one_of("float64", ("float32", "float64"), doc="floating-point precision")
+    log_interval: int = bounded(100, 1, 10**6, doc="frames between host syncs / TensorBoard writes")
+    image_interval: int = bounded(500, 0, 10**9, doc="frames between residual-phase images (0: none)")
+    progress: bool = described(True, doc="progress bar")
+    divergence_windows: int = bounded(3, 0, 10**6, doc="stop when the residual exceeds the open-loop turbulence in "
+                                                        "this many consecutive log windows (0: only on blow-up)")
+    cache_dir: Optional[str] = described("runs/cache", doc="offline results (DM fit, Riccati gains); null: none")
+    threads: Optional[int] = bounded(None, 1, 1024, doc="torch / BLAS threads of this run (null: the cores, divided "
+                                                        "by the jobs a parallel launcher runs at once)")
+    max_memory_gb: Optional[float] = bounded(None, 0, 1e6, lo_open=True,
+                                             doc="refuse runs estimated above this (null: 80 % of the available)")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        out = []
+        if self.steps and self.burn_in >= self.steps:
+            out.append(("sim.burn_in", f"must be smaller than sim.steps ({self.steps}), got {self.burn_in}"))
+        if self.device == "cuda" and not torch.cuda.is_available():
+            out.append(("sim.device", "cuda was requested but no CUDA device is available; allowed here: cpu, auto"))
+        return out
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return {"float32": torch.float32, "float64": torch.float64}[self.dtype]
+
+    @property
+    def torch_device(self) -> torch.device:
+        if self.device == "auto":
+            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return torch.device(self.device)
+
+
+@dataclass
+class RunConfig:
+    """The whole run: one schema per group; ``controller`` is the schema of the law chosen."""
+
+    telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    wfs: WFSConfig = field(default_factory=WFSConfig)
+    dm: DMConfig = field(default_factory=DMConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
+    controller: Any = MISSING
+
+    def check(self, run) -> list[tuple[str, str]]:
+        out = []
+        change = self.atmosphere.change
+        if change is not None and self.sim.steps and change.at_step >= self.sim.steps:
+            out.append(("atmosphere.change.at_step", f"must be smaller than sim.steps ({self.sim.steps}), "
+                                                     f"got {change.at_step}"))
+        # frozen flow is sampled at the frame rate: a layer crossing more than a subaperture per frame is a unit
+        # mistake (mm/s for m/s, kHz for Hz), and would need screens of absurd size
+        atm, pitch = self.atmosphere, self.telescope.diameter / self.telescope.n_subaps
+        wind = max(atm.speeds, default=0.0) * max(1.0, (change.wind_scale or 1.0) if change else 1.0)
+        if wind * atm.dt > pitch:
+            move = f"a layer at {wind:g} m/s moves {wind * atm.dt:.3g} m per {atm.frequency:g} Hz frame, more than a " \
+                   f"subaperture ({pitch:.3g} m)"
+            if atm.frequency < 50:
+                out.append(("atmosphere.frequency", f"{move}: the frame rate is in Hz (AO loops run at 100-5000 Hz)"))
+            elif max(atm.speeds) > 60:
+                out.append(("atmosphere.speeds", f"{move}: speeds are in m/s (turbulent layers move at 0-60 m/s)"))
+            else:
+                out.append(("telescope.n_subaps", f"{move}: use fewer, larger subapertures (telescope.diameter / "
+                                                  f"n_subaps >= {wind * atm.dt:.3g} m) or a higher frame rate"))
+        return out
+
+
+def field_help(law: str) -> str:
+    """The presets of each config group, then the fields of every group (and of the law ``law``): type, range or
+    choices, meaning; for ``--help``."""
+    lines = ["== Config groups (group=option) =="]
+    for group in sorted(os.listdir(CONF_DIR)):
+        if os.path.isdir(os.path.join(CONF_DIR, group)):
+            options = sorted(f[:-5] for f in os.listdir(os.path.join(CONF_DIR, group)) if f.endswith(".yaml"))
+            lines.append(f"  {group}: {', '.join(options)}")
+    lines += ["", "== Fields (group.field=value; type, range, meaning) =="]
+    groups = [(f.name, f.default_factory) for f in dataclasses.fields(RunConfig) if f.name != "controller"]
+    groups.append(("controller", CONTROLLERS[law].schema if law in CONTROLLERS else None))
+    for group, schema in groups:
+        if schema is None:
+            continue
+        lines.append(f"  {group}:" + (f" ({law})" if group == "controller" else ""))
+        for name, text in field_docs(schema).items():
+            kind = getattr(schema.__dataclass_fields__[name].type, "__name__", schema.__dataclass_fields__[name].type)
+            lines.append(f"    {group}.{name} ({kind}): {text}")
+    return "\n".join(lines)
+
+
+def _register() -> None:
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=RunConfig)
+    for name, law in CONTROLLERS.items():
+        cs.store(group="controller", name=f"{name}_schema", node=law.schema)
+    if not OmegaConf.has_resolver("aotorch_fields"):
+        OmegaConf.register_new_resolver("aotorch_fields", field_help)
+
+
+_register()
+
+
+def _schemas() -> dict[str, type]:
+    """{group: schema class} of the fixed groups."""
+    return {f.name: f.default_factory for f in dataclasses.fields(RunConfig) if f.name != "controller"}
+
+
+def _did_you_mean(key: str) -> str:
+    """' (it is model.ar1)' when the unknown ``group.field`` is a field of another group."""
+    field_name = key.rpartition(".")[2]
+    for group, schema in _schemas().items():
+        if field_name in {f.name for f in dataclasses.fields(schema)} and not key.startswith(group + "."):
+            return f" (it is {group}.{field_name})"
+    return ""
+
+
+def explain(err: BaseException) -> str:
+    """One line for a composition / OmegaConf error: '<field>: <message>' (the field OmegaConf names)."""
+    while err.__cause__ is not None and not isinstance(err, OmegaConfBaseException):
+        err = err.__cause__
+    key = getattr(err, "full_key", None)
+    lines = [line.strip() for line in str(getattr(err, "msg", "") or err).strip().splitlines()]
+    message = lines[0] if lines and lines[0] else type(err).__name__
+    schema = getattr(err, "object_type", None)
+    if isinstance(err, (ConfigAttributeError, ConfigKeyError)) and key and dataclasses.is_dataclass(schema):
+        allowed = ", ".join(sorted(f.name for f in dataclasses.fields(schema)))
+        return f"{key}: unknown field{_did_you_mean(key)}; allowed: {allowed}"
+    starts = [i for i, line in enumerate(lines) if line.startswith("Available options")]
+    if "Could not find" in message and starts:
+        options = []
+        for line in lines[starts[0] + 1:]:
+            if not line or line.startswith("Config search path"):
+                break
+            options.append(line)
+        message += f"; available: {', '.join(options)}"
+    return f"{key}: {message}" if key else message
+
+
+def compose(overrides: list[str] = ()) -> DictConfig:
+    """The composed (typed) config of ``python -m aotorch <overrides>``, for scripts and benchmarks.
+
+    Raises ConfigError (one line naming the field) for an override Hydra or the schemas reject.
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        try:
+            return hydra_compose("config", overrides=list(overrides))
+        except (HydraException, OmegaConfBaseException) as err:
+            raise ConfigError(explain(err)) from None
+
+
+def _typed(cfg: DictConfig | Mapping) -> DictConfig:
+    """``cfg`` merged into the schemas (a plain mapping is type-checked here as Hydra does at composition)."""
+    plain = OmegaConf.to_container(cfg, resolve=False) if isinstance(cfg, DictConfig) else dict(cfg)
+    if not isinstance(plain.get("controller"), Mapping):
+        raise ConfigError("controller: config group is missing (e.g. controller=integrator)")
+    name = plain["controller"].get("name")
+    if name not in CONTROLLERS:
+        raise ConfigError(f"controller.name: must be one of {', '.join(CONTROLLERS)}, got {name!r}")
+    base = OmegaConf.structured(RunConfig)
+    base.controller = OmegaConf.structured(CONTROLLERS[name].schema)
+    return OmegaConf.merge(base, plain)
+
+
+def parse_config(cfg: DictConfig | Mapping) -> RunConfig:
+    """Validate a composed config (Hydra's DictConfig, or a plain nested mapping) -> RunConfig.
+
+    Raises ConfigError naming the field: unknown keys, wrong types, values outside their declared range, and the
+    schemas' cross-group constraints.
+    """
+    try:
+        run = OmegaConf.to_object(_typed(cfg))
+    except OmegaConfBaseException as err:
+        raise ConfigError(explain(err)) from None
+    validate(run)
+    return run
+
+
+def law_config(name: str, **fields) -> Any:
+    """The schema instance of law ``name`` with ``fields`` set, its ranges checked (interpolations must be
+    resolved; cross-group constraints need the whole run: :func:`parse_config`)."""
+    if name not in CONTROLLERS:
+        raise ConfigError(f"controller.name: must be one of {', '.join(CONTROLLERS)}, got {name!r}")
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(CONTROLLERS[name].schema), fields))
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"controller.{explain(err)}") from None
+    check_ranges(cfg, "controller")
+    return cfg
+
+
+def plain(run: RunConfig) -> dict:
+    """The run config as a plain nested dict (for summaries, hparams and fingerprints)."""
+    return dataclasses.asdict(run)

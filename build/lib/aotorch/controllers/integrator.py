@@ -1,0 +1,56 @@
+"""Integrator with a regularised least-squares reconstructor."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..schema import bounded
+from .base import Controller
+
+
+@dataclass
+class IntegratorConfig:
+    """``controller=integrator``."""
+
+    name: str = "integrator"
+    gain: float = bounded(0.5, 0, 2, lo_open=True, hi_open=True, doc="loop gain g in u_k = u_{k-1} + g R y_k")
+    regularisation: float = bounded(1e-3, 0, 1, lo_open=True,
+                                    doc="Tikhonov weight alpha relative to the largest eigenvalue of M^T M")
+
+
+def regularised_reconstructor(m_int: torch.Tensor, alpha: float) -> torch.Tensor:
+    """R = (M^T M + alpha s_max I)^{-1} M^T with piston removed from its output, [n_act, p].
+
+    s_max is the largest eigenvalue of M^T M. R = M^T (M M^T + alpha s_max I)^{-1} maps into the row space of M,
+    so modes the WFS cannot see (waffle, and piston up to DM edge effects) are never integrated; the explicit
+    piston projection (I - 1 1^T / n) removes the DM piston that edge subapertures see faintly.
+    """
+    mtm = m_int.T @ m_int
+    s_max = torch.linalg.eigvalsh(mtm)[-1]
+    eye = torch.eye(mtm.shape[0], device=m_int.device, dtype=m_int.dtype)
+    chol = torch.linalg.cholesky(mtm + alpha * s_max * eye)
+    rec = torch.cholesky_solve(m_int.T, chol)
+    return rec - rec.mean(dim=0, keepdim=True)
+
+
+class Integrator(Controller):
+    """u_k = u_{k-1} + g R y_k (``gain`` g, ``regularisation`` alpha of :func:`regularised_reconstructor`)."""
+
+    name = "integrator"
+    divergence_hint = "lower controller.gain (with the two-frame delay the integrator is stable below about 1)"
+
+    def __init__(self, plant, cfg: IntegratorConfig, **kwargs):
+        super().__init__(plant, cfg, **kwargs)
+        self.rec = cfg.gain * regularised_reconstructor(plant.interaction_matrix, cfg.regularisation)
+        self.reset()
+
+    def reset(self) -> None:
+        self.u = self.zeros_command()
+
+    def step(self, y: torch.Tensor) -> torch.Tensor:
+        self.u = self.u + self.rec @ y
+        return self.u
+
+    def summary(self) -> dict:
+        return {"gain": self.cfg.gain, "regularisation": self.cfg.regularisation}

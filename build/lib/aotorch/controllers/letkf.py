@@ -1,0 +1,174 @@
+"""The local ETKF (LETKF): every domain's analysis in one batched eigendecomposition, plus piston removal."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..geometry import decompose
+from ..schema import bounded, described, one_of
+from .etkf import ETKF, EnsembleConfig
+
+
+@dataclass
+class LETKFConfig(EnsembleConfig):
+    """``controller=letkf``: the ETKF's fields plus the domain decomposition (defaults: the telescope's preset)."""
+
+    name: str = "letkf"
+    domains_per_side: int = bounded("${telescope.domains_per_side}", 1, 1000,
+                                    doc="estimation domains per side of the actuator grid")
+    margin: int = bounded("${telescope.domain_margin}", 0, 1000,
+                          doc="observation region: subapertures around the domain")
+    min_actuators: int = bounded("${telescope.domain_min_actuators}", 1, 1_000_000,
+                                 doc="smaller domains merge into a neighbour")
+    piston: str = one_of("remove", ("none", "remove"), doc="differential pistons between domains")
+    piston_in_loop: bool = described(True, doc="true: correct the analysed ensemble; false: only the command")
+    partitions: int = bounded(1, 1, 2, doc="2: add a partition shifted by half a domain, average the analyses")
+    taper: Optional[float] = bounded(None, 0, None, lo_open=True,
+                                     doc="Gaussian localisation of r_inv in subapertures (null: none)")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        out = super().check(run)
+        ns = run.telescope.n_subaps
+        if self.domains_per_side > ns + 1:
+            out.append(("controller.domains_per_side", f"must be <= {ns + 1} (actuators per side of "
+                                                       f"telescope.n_subaps = {ns}), got {self.domains_per_side}"))
+        if self.margin > ns:
+            out.append(("controller.margin", f"must be <= telescope.n_subaps = {ns}, got {self.margin}"))
+        return out
+
+
+class LETKF(ETKF):
+    """Domain-decomposed ETKF (Hunt et al. 2007, sec. 2.3; the paper's local ETKF).
+
+    The actuators are split into B estimation domains (:func:`aotorch.geometry.decompose`); domain b analyses its
+    local state (its actuators in both blocks of x) with the slopes of its observation region. All domains are
+    padded to n_max / p_max and stacked:
+
+        Xl = X[state_idx]  [B, n_max, m],   HXl = HX[obs_idx]  [B, p_max, m],   yl = y[obs_idx],
+        r_inv_l = r_inv[obs_idx] * taper  (0 on padding)   [B, p_max],
+        Xa_l = etkf_analysis(Xl, HXl, yl, r_inv_l, rho)     (one batched square root of [B, m, m]),
+
+    then the estimation-domain rows are scattered back (each actuator belongs to exactly one domain). The padding
+    indices point at row 0: padded observations have r_inv = 0 (the analysis masks them out) and padded state
+    rows are never scattered back, so padding changes nothing and costs no copy. With the ETKF's
+    noise localisation (default) the rows transformed are the domain's phi_{k-1} block (n_max / 2 rows) and
+    phi_k^a = a phi_{k-1}^a + V follows (see :class:`ETKF`); otherwise both blocks (n_max rows).
+
+    Differential pistons (``piston=remove``): slopes inside a domain do not see its mean, so the reassembled
+    mean has steps between domains. With E [n_act, B] the domain indicator and G = D E [p, B] (non-zero only on
+    subapertures straddling a boundary), the offsets c = G^+ (y_pol - D phi_bar_{k-1}), the minimum-norm least
+    squares solution (the unobservable global piston gets none), are added to the analysed mean: to every member
+    (``piston_in_loop=true``, the ensemble itself is corrected) or only to the mean the command is computed from
+    (``piston_in_loop=false``, a post-processing).
+
+    ``partitions=2`` (the paper's perspective): a second partition shifted by half a domain is analysed in the
+    same batch and each row's two analyses are averaged, so no boundary of one partition is a boundary of the
+    other; the piston fit then uses both partitions' domain indicators, E = [E_1, E_2].
+
+    Optional ``taper`` (subapertures): r_inv_l *= exp(-dist^2 / (2 taper^2)), dist the Chebyshev distance from
+    the bounding box of the subapertures touching the domain to the subaperture centre (observation localisation,
+    Hunt et al. 2007 sec. 2.3).
+    """
+
+    name = "letkf"
+
+    def __init__(self, plant, cfg: LETKFConfig, *, model, seed=0):
+        # the batched layout first: the ETKF's set-up (R, the first ensemble) already uses it
+        self.plant, self.cfg = plant, cfg
+        g = plant.geometry
+        dev, dt = plant.device, plant.dtype
+        self.decs = [decompose(g, cfg.domains_per_side, cfg.margin, cfg.min_actuators, shifted=bool(j))
+                     for j in range(cfg.partitions)]
+        self.dec = self.decs[0]
+        self.n_domains = sum(d.n_domains for d in self.decs)
+        self.n_max, self.p_max = max(d.n_max for d in self.decs), max(d.p_max for d in self.decs)
+        n = g.n_actuators
+        self._layout = {}
+        for blocks in (1, 2):     # x = [phi_k; phi_{k-1}] (2 n rows) or its observed block phi_{k-1} (n rows)
+            pads = [d.padded_indices(n, g.n_valid_subaps, blocks, self.n_max, self.p_max) for d in self.decs]
+            state_idx = torch.as_tensor(np.concatenate([s for s, _ in pads]), device=dev)
+            self._layout[blocks * n] = self._scatter_plan(state_idx, blocks * n)
+        self.obs_idx = torch.as_tensor(np.concatenate([o for _, o in pads]), device=dev)
+        padded = self.obs_idx >= g.n_slopes
+        # padded observations read slope 0 and get r_inv = 0: etkf_weights masks them out whatever they hold
+        self.obs_gather = torch.where(padded, 0, self.obs_idx)
+        self.obs_weight = torch.where(padded, 0.0, self._taper(dev, dt))          # [B, p_max]
+        E = torch.zeros(n, self.n_domains, device=dev, dtype=dt)
+        labels = np.concatenate([d.domain_of_actuator + sum(e.n_domains for e in self.decs[:j])
+                                 for j, d in enumerate(self.decs)])
+        E[torch.arange(n, device=dev).repeat(cfg.partitions), torch.as_tensor(labels, device=dev)] = 1.0
+        self.E = E
+        G = plant.fried.apply(E)                                 # [p, B]: non-zero on boundary subapertures only
+        # minimum-norm least squares: the global piston (G 1 = 0) gets no offset; one domain -> c = 0. Computed in
+        # float64: in float32 the null singular value (~1e-7) would pass the cut and invert into a huge piston.
+        self.piston_solve = torch.linalg.pinv(G.double(), rtol=1e-10).to(dt)     # [B, p]
+        super().__init__(plant, cfg, model=model, seed=seed)
+
+    def set_noise_variance(self, noise_variance: float) -> None:
+        """R in every local analysis too: r_inv_l = taper / (noise_variance + model_noise), 0 on padding."""
+        super().set_noise_variance(noise_variance)
+        self.r_inv_local = (1.0 / self.r_var) * self.obs_weight
+
+    def initial_offset(self):
+        """Post-processing (``piston_in_loop=false``) starts from zero offsets; otherwise none."""
+        if self.cfg.piston == "remove" and not self.cfg.piston_in_loop:
+            return self.zeros_command()
+        return None
+
+    @staticmethod
+    def _scatter_plan(idx: torch.Tensor, rows: int):
+        """(gather index [B, r_max] with the padding pointing at row 0, destination rows, source positions in
+        [B * r_max]). Padded state rows may hold any value: their analyses are never scattered back."""
+        valid = idx < rows
+        return torch.where(valid, idx, 0), idx[valid], torch.nonzero(valid.flatten()).squeeze(1)
+
+    def _taper(self, dev, dt) -> torch.Tensor:
+        """[B, p_max] localisation weights (ones without a taper)."""
+        ones = torch.ones(self.obs_idx.shape, device=dev, dtype=dt)
+        if self.cfg.taper is None:
+            return ones
+        g = self.plant.geometry
+        rc = torch.as_tensor(g.subap_rc, device=dev, dtype=dt) + 0.5      # subap centres on the actuator grid
+        rc = torch.cat([rc, rc, rc.new_zeros(1, 2)])[self.obs_idx]         # [B, p_max, 2]
+        box = torch.as_tensor(np.concatenate([d.boxes for d in self.decs]), device=dev, dtype=dt)   # [B, 2, 2]
+        # the box of the subapertures touching the domain: actuator box grown by half a subaperture
+        centre, half = box.mean(dim=1)[:, None, :], (0.5 * (box[:, 1] - box[:, 0]) + 0.5)[:, None, :]
+        dist = ((rc - centre).abs() - half).clamp(min=0).amax(dim=-1)    # Chebyshev distance beyond that box
+        return torch.exp(-0.5 * (dist / self.cfg.taper) ** 2)
+
+    def transform(self, rows, HX, y, a):
+        """Local transforms of ``rows`` [r, m] (r = 2 n_act for x, n_act for phi_{k-1}), one batched analysis,
+        then the piston correction; returns (rows [r, m], the command-only offset or None)."""
+        m = rows.shape[1]
+        gather, dst, src = self._layout[rows.shape[0]]
+        with self.stage("gather"):
+            Xl, HXl, yl = rows[gather], HX[self.obs_gather], y[self.obs_gather]   # [B, r_max, m], [B, p_max, m]
+        Xa_l = self.local_analysis(Xl, HXl, yl, self.r_inv_local)
+        with self.stage("scatter"):
+            if len(self.decs) == 1:        # each row lies in exactly one domain
+                out = torch.empty_like(rows)
+                out[dst] = Xa_l.reshape(-1, m)[src]
+            else:                          # one domain per partition: the partitions' analyses are averaged
+                out = torch.zeros_like(rows).index_add_(0, dst, Xa_l.reshape(-1, m)[src]) / len(self.decs)
+        if self.cfg.piston != "remove":
+            return out, None
+        with self.stage("piston"):
+            n = self.n_act
+            c = self.piston_solve @ (y - self.plant.fried.apply(out[-n:].mean(dim=1)))
+            shift = self.E @ c
+            blocks = rows.shape[0] // n
+            if self.cfg.piston_in_loop:
+                return out + shift.repeat(blocks)[:, None], None
+            # post-processing: phi_k^a carries the same offset as phi_{k-1}^a (times a in the localised form)
+            return out, shift * (a if blocks == 1 else 1.0)
+
+    def summary(self) -> dict:
+        out = super().summary()
+        cfg = self.cfg
+        out.update({"n_domains": self.n_domains, "n_max": self.n_max, "p_max": self.p_max,
+                    "partitions": len(self.decs), "piston": cfg.piston, "piston_in_loop": cfg.piston_in_loop,
+                    "taper": cfg.taper})
+        return out

@@ -1,0 +1,652 @@
+"""Batched linear-algebra kernels: the ETKF analysis and the filtering Riccati equation.
+
+References
+----------
+Hunt, Kostelich & Szunyogh (2007), "Efficient data assimilation for spatiotemporal
+chaos: a local ensemble transform Kalman filter", Physica D 230, 112-126.
+Sakov & Oke (2008), "Implications of the form of the ensemble transformation in the
+ensemble square root filters", Mon. Weather Rev. 136, 1042-1053.
+Higham (1997), "Stable iterations for the matrix square root", Numer. Algorithms 15,
+227-242 (the coupled Newton-Schulz iteration).
+Chu, Fan & Lin (2005), "A structure-preserving doubling algorithm for
+continuous-time algebraic Riccati equations", Linear Algebra Appl. 396, 55-80;
+Anderson (1978), "Second-order convergent algorithms for the steady-state Riccati
+equation", Int. J. Control 28, 295-306.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+
+__all__ = [
+    "SOLVERS",
+    "RiccatiError",
+    "analysis_flops",
+    "batched_eigh",
+    "etkf_weights",
+    "etkf_analysis",
+    "inverse_sqrt",
+    "solve_filter_dare",
+    "kalman_gain",
+]
+
+SOLVERS = ("eigh", "cholesky", "newton_schulz")
+
+
+class RiccatiError(RuntimeError):
+    """The Riccati equation could not be solved (singular innovation, no convergence)."""
+
+
+def _batch_shape(named: list[tuple[str, torch.Size]]) -> torch.Size:
+    """Broadcast the batch shapes in order, naming the first argument that does not fit."""
+    shape = torch.Size()
+    for name, batch in named:
+        try:
+            shape = torch.broadcast_shapes(shape, batch)
+        except RuntimeError:
+            raise ValueError(
+                f"{name} batch shape {tuple(batch)} does not broadcast with {tuple(shape)}"
+            ) from None
+    return shape
+
+
+def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigenpairs of a batch of symmetric matrices, the batch optionally split over threads.
+
+        A = V diag(d) V^T,   d ascending
+
+    ``torch.linalg.eigh`` (which reads the lower triangle) on the whole batch when ``workers``
+    is None.  With ``workers`` = t the flattened batch is cut into t contiguous chunks that are
+    solved on t Python threads, one LAPACK thread each: ``torch.set_num_threads(1)`` holds for
+    the whole parallel section and the previous count is restored after it.  The count is
+    process-global, so other Python threads computing with torch meanwhile run on one thread too.
+    CPU tensors only: on another device the batch goes to one call.
+
+    Parameters
+    ----------
+    A : [..., m, m] symmetric.
+    workers : None (one call) or the number of threads, >= 1.
+
+    Returns
+    -------
+    d : [..., m] eigenvalues, ascending.
+    V : [..., m, m] orthonormal eigenvectors in columns.
+    """
+    _check_workers(workers)
+    batch = A.shape[:-2]
+    flat = A.reshape(-1, *A.shape[-2:])
+    if workers is None or A.device.type != "cpu" or flat.shape[0] == 0:
+        return torch.linalg.eigh(A)
+    chunks = flat.tensor_split(min(workers, flat.shape[0]))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(len(chunks)) as pool:
+            parts = list(pool.map(torch.linalg.eigh, chunks))
+    finally:
+        torch.set_num_threads(threads)
+    d = torch.cat([part[0] for part in parts])
+    V = torch.cat([part[1] for part in parts])
+    return d.reshape(*batch, -1), V.reshape(A.shape)
+
+
+def inverse_sqrt(
+    A: torch.Tensor,
+    warm_start: torch.Tensor | None = None,
+    tol: float | None = None,
+    max_iter: int = 30,
+    lower: float | torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """An inverse square root S of SPD matrices (S^T A S = I) by GEMMs only.
+
+    With X0 the warm start (the identity without one), the scaled coupled Newton-Schulz
+    iteration (Higham 1997) runs on the whitened, normalised matrix M:
+
+        M   = X0^T A X0 / c,      c = min(||X0^T A X0||_F, ||X0^T A X0||_inf) >= lambda_max
+        Y_0 = M,  Z_0 = I,        T_j = (3 I - alpha_j Z_j Y_j) / 2,
+        Y_{j+1} = sqrt(alpha_j) Y_j T_j,    Z_{j+1} = sqrt(alpha_j) T_j Z_j
+        S   = X0 Z / sqrt(c)                            (Z_j -> M^-1/2, Y_j -> M^1/2)
+
+    Three GEMMs per iteration.  Y_j = M Z_j throughout, and the eigenvalues t of Z_j Y_j stay
+    in (0, 1]: each step maps t to g(alpha_j t), g(t) = t (3 - t)^2 / 4, which is positive and
+    at most 1 for 0 < t < 3.  So for every SPD A, nonsingular X0 and alpha_j in [1, 3) the
+    iteration converges, quadratically at the end.  alpha_j only sets the speed: with a lower
+    bound ``lower`` <= lambda_min(X0^T A X0), the spectrum of Z_j Y_j lies in [l_j, 1],
+    l_0 = lower / c, and
+
+        alpha_j = 3 / (1 + sqrt(l_j) + l_j),    l_{j+1} = g(alpha_j l_j)
+
+    balances g(alpha_j l_j) = g(alpha_j) (the same as 3 (1 - sqrt l) / (1 - l^(3/2)), without
+    its 0 / 0 at l = 1).  Small eigenvalues then grow by about 6.75 rather than 2.25 per step.
+    Without ``lower``, alpha_j = 1.  Each entry stops at the first j with residual
+
+        r_j = ||I - Z_j Y_j||_F <= tol
+
+    (r_j = ||I - S_j^T A S_j||_F in exact arithmetic, and it costs no extra product) and is
+    frozen there, so its result does not depend on the rest of the batch.
+
+    Without a warm start S = A^-1/2 is the symmetric root.  A warm start that does not commute
+    with A (e.g. the root of a previous, different A) gives S = X0 (X0^T A X0)^-1/2: a valid
+    square root, S S^T = A^-1, but not the symmetric one.
+
+    Why the coupled form: the uncoupled X_{j+1} = X_j (3 I - A X_j^2) / 2 started from a
+    matrix that does not commute with A multiplies the error's component on the eigenvector
+    pair (i, j) of A by (1 - sqrt(d_i / d_j)) / 2, so it diverges once kappa(A) > 9.
+
+    Parameters
+    ----------
+    A : [..., m, m] symmetric positive definite.
+    warm_start : [..., m, m] nonsingular X0, batch dims broadcasting with A's; None = identity.
+    tol : residual tolerance; None = 100 sqrt(m) eps (dtype's eps).
+    max_iter : most iterations, >= 0.
+    lower : lower bound of the eigenvalues of X0^T A X0 (of A without a warm start), a float
+        or a tensor broadcastable to the batch dims; None = no scaling.
+
+    Returns
+    -------
+    S : [..., m, m] with S^T A S = I where converged.
+    iterations : [...] int64, iterations taken (max_iter where not converged).
+    converged : [...] bool, r <= tol reached.  Non-finite inputs never converge.
+
+    One host sync per iteration (the stopping test).
+    """
+    m = A.shape[-1]
+    if tol is None:
+        tol = 100 * math.sqrt(m) * torch.finfo(A.dtype).eps
+    M = A if warm_start is None else warm_start.mT @ A @ warm_start
+    M = 0.5 * (M + M.mT)
+    c = torch.minimum(torch.linalg.matrix_norm(M), torch.linalg.matrix_norm(M, ord=math.inf))[..., None, None]
+    eye = torch.eye(m, dtype=A.dtype, device=A.device)
+    Y, Z = M / c, eye.expand_as(M)
+    R = eye - Y
+    low = None if lower is None else torch.as_tensor(lower, dtype=A.dtype, device=A.device)[..., None, None] / c
+    iterations = torch.zeros(M.shape[:-2], dtype=torch.int64, device=A.device)
+    converged = torch.zeros(M.shape[:-2], dtype=torch.bool, device=A.device)
+    for j in range(max_iter + 1):
+        newly = ~converged & (torch.linalg.matrix_norm(R) <= tol)
+        iterations = torch.where(newly, j, iterations)
+        converged = converged | newly
+        if j == max_iter or bool(converged.all()):
+            break
+        if low is None:
+            T, gain = eye + 0.5 * R, 1.0
+        else:
+            sl = low.clamp(0, 1).sqrt()
+            alpha = 3 / (1 + sl + sl * sl)
+            T, gain = 0.5 * (3 * eye - alpha * (eye - R)), alpha.sqrt()
+            t = alpha * low
+            low = t * (3 - t) ** 2 / 4
+        done = converged[..., None, None]
+        Y, Z = torch.where(done, Y, gain * (Y @ T)), torch.where(done, Z, gain * (T @ Z))
+        R = eye - Z @ Y
+    iterations = torch.where(converged, iterations, max_iter)
+    S = Z / c.sqrt()
+    return (S if warm_start is None else warm_start @ S), iterations, converged
+
+
+def _check_workers(workers) -> None:
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be None or an int >= 1, got {workers!r}")
+
+
+def _check_solver_options(solver, warm_start, m, dtype, tol, max_iter, workers) -> None:
+    """The solver name, workers, and the Newton-Schulz options where that solver uses them."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    _check_workers(workers)
+    if solver != "newton_schulz":
+        return
+    if warm_start is not None:
+        if warm_start.ndim < 2 or warm_start.shape[-2:] != (m, m):
+            raise ValueError(f"warm_start must be [..., m, m] with m={m}, got shape {tuple(warm_start.shape)}")
+        if warm_start.dtype != dtype:
+            raise ValueError(f"warm_start dtype {warm_start.dtype} does not match HXf dtype {dtype}")
+    if tol is not None and not tol > 0:
+        raise ValueError(f"tol must be > 0 or None, got {tol!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
+        raise ValueError(f"max_iter must be an int >= 0, got {max_iter!r}")
+
+
+def etkf_weights(
+    HXf: torch.Tensor,
+    y: torch.Tensor,
+    r_inv: torch.Tensor,
+    inflation: float | torch.Tensor = 1.0,
+    validate: bool = True,
+    *,
+    solver: str = "eigh",
+    warm_start: torch.Tensor | None = None,
+    tol: float | None = None,
+    max_iter: int = 30,
+    workers: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ensemble-space ETKF weights (Hunt et al. 2007, eqs. 20-24).
+
+    With ym the member mean of HXf, Y' = HXf - ym, C = Y'^T R^-1 and k = m - 1:
+
+        A   = k I / rho + C Y'   [..., m, m],    P~a = A^-1
+        w   = P~a C (y - ym)
+        W W^T = k P~a,   W 1 = sqrt(rho) 1
+
+    so that the analysis of any state block Xf with the same members is
+    Xa = xm + X' (w 1^T + W), with mean xm + X' w and covariance X' P~a X'^T.  Y' 1 = 0 makes
+    1 an eigenvector of A with eigenvalue k / rho, the one that fixes W 1.  The square root
+    W is chosen by ``solver`` (Sakov & Oke 2008: every W = (k P~a)^(1/2) U, U orthogonal with
+    U 1 = 1, gives the same mean and covariance):
+
+    ``"eigh"`` (default), the symmetric root: A = V diag(d) V^T,
+
+        w = V diag(1/d) V^T C (y - ym),    W = V diag(sqrt(k / d)) V^T.
+
+    ``"cholesky"``, a mean-preserving Cholesky root: A = L L^T, u = 1 / sqrt(m),
+    v = L^T 1 / |L^T 1|, c = u^T v,
+
+        w = L^-T L^-1 C (y - ym)                                  (cholesky_solve)
+        W = sqrt(k) L^-T R,   R = I + K + K^2 / (1 + c),   K = v u^T - u v^T
+
+    R is the rotation of the (u, v) plane taking u to v (identity on its complement):
+    W W^T = k L^-T L^-1 = k A^-1, and |L^T 1|^2 = 1^T A 1 = m k / rho gives
+    W 1 = sqrt(k m) L^-T v = sqrt(rho) 1.  c > -1 always ((L^T 1)_m = L_mm > 0, so
+    1 + c >= 1 / (2 m)).  A rotation rather than the Householder reflection taking u to v:
+    with no information (A = k I / rho, v = u) the reflection I - 2 z z^T / |z|^2, z = u - v,
+    is 0 / 0, and its stable-sign variant negates every perturbation, while R = I.  One
+    Cholesky, one triangular solve with m right-hand sides, O(m^2) besides.
+
+    ``"newton_schulz"``, GEMMs only (batched eigh on CUDA runs one matrix at a time for
+    m > 32): S from :func:`inverse_sqrt`, S^T A S = I, then
+
+        W = sqrt(k) S,    w = S S^T C (y - ym).
+
+    Without a warm start S = A^-1/2 and W is the symmetric root (the eigh result, to the
+    tolerance); the iteration is scaled by the known lambda_min(A) = k / rho.  With
+    ``warm_start`` = W_prev (the W this function returned for the previous frame, any solver)
+    the iteration starts from X0 = P W_prev P / sqrt(k) + sqrt(rho / k) 1 1^T / m,
+    P = I - 1 1^T / m: X0 and X0^T map 1 to sqrt(rho / k) 1 like A^-1/2, hence
+    S = X0 (X0^T A X0)^-1/2 does too and W 1 = sqrt(rho) 1 whatever the warm start holds.  That
+    S is a valid root but not the symmetric one: its orthogonal factor follows the warm start.
+    Entries that do not converge within ``max_iter`` (e.g. a singular or non-finite warm
+    start) are recomputed by eigh (symmetric root); one host sync decides which.  No state is
+    kept between calls: the caller passes the returned W back as the next ``warm_start``.
+
+    Parameters
+    ----------
+    HXf : [..., p, m] forecast members in observation space (m >= 2 columns).
+    y : [..., p] observations.
+    r_inv : [..., p] diagonal of R^-1, >= 0; a zero drops that row entirely, so
+        padded rows of HXf and y may hold any value, even non-finite.
+    inflation : rho >= 1, a float or a tensor broadcastable to the batch dims;
+        the prior covariance is rho X' X'^T / (m - 1).
+    validate : check the values of r_inv and inflation (two host syncs on a GPU); a control loop that
+        checked them once passes False.
+    solver : one of :data:`SOLVERS`: "eigh", "cholesky" or "newton_schulz".
+    warm_start : [..., m, m] previous W, batch dims broadcasting with the others; None = cold
+        start.  Used by "newton_schulz" only (a hint: the other solvers ignore it).
+    tol, max_iter : residual tolerance (None = 100 sqrt(m) eps) and iteration cap of
+        "newton_schulz", see :func:`inverse_sqrt`; ignored by the other solvers.
+    workers : split every eigh of this call (solver "eigh", the Newton-Schulz fallback) over
+        this many threads, see :func:`batched_eigh`; None = one call.
+
+    Leading batch dims of all arguments broadcast together.
+
+    Returns
+    -------
+    w : [..., m] mean-update weights.
+    W : [..., m, m] perturbation transform (symmetric for "eigh").
+
+    Raises
+    ------
+    ValueError
+        Shapes, dtypes or options do not fit, or (with ``validate``) r_inv < 0 or rho < 1.
+    torch.linalg.LinAlgError
+        "cholesky" only: A is not positive definite in working precision (A >= k I / rho, so only
+        for kappa(A) near 1 / eps).
+    """
+    if HXf.ndim < 2:
+        raise ValueError(f"HXf must be [..., p, m], got shape {tuple(HXf.shape)}")
+    p, m = HXf.shape[-2:]
+    if m < 2:
+        raise ValueError(f"HXf needs at least 2 ensemble members (columns), got m={m}")
+    if not HXf.is_floating_point():
+        raise ValueError(f"HXf must be a floating-point tensor, got {HXf.dtype}")
+    for name, t in (("y", y), ("r_inv", r_inv)):
+        if t.ndim < 1 or t.shape[-1] != p:
+            raise ValueError(f"{name} must be [..., p] with p={p}, got shape {tuple(t.shape)}")
+        if t.dtype != HXf.dtype:
+            raise ValueError(f"{name} dtype {t.dtype} does not match HXf dtype {HXf.dtype}")
+    _check_solver_options(solver, warm_start, m, HXf.dtype, tol, max_iter, workers)
+    if isinstance(inflation, (int, float)):
+        # a Python number stays on the host: no per-call host-to-device copy (a sync on a GPU)
+        rho = torch.tensor(float(inflation), dtype=torch.float64)
+        prior = (m - 1) / float(inflation)
+    else:
+        rho = torch.as_tensor(inflation, dtype=HXf.dtype, device=HXf.device)
+        prior = None
+    _batch_shape(
+        [
+            ("HXf", HXf.shape[:-2]),
+            ("y", y.shape[:-1]),
+            ("r_inv", r_inv.shape[:-1]),
+            ("inflation", rho.shape),
+        ]
+        + ([("warm_start", warm_start.shape[:-2])] if warm_start is not None and solver == "newton_schulz" else [])
+    )
+    # Negated comparisons so that NaN is rejected as well.
+    if validate and not bool((rho >= 1).all()):
+        raise ValueError("inflation must be >= 1")
+    if validate and not bool((r_inv >= 0).all()):
+        raise ValueError("r_inv must be non-negative (0 marks an ignored row)")
+
+    A, Cd = ensemble_gram(HXf, y, r_inv, prior if prior is not None else (m - 1) / rho)
+    return square_root(A, Cd, prior if prior is not None else (m - 1) / rho, solver=solver, warm_start=warm_start,
+                       tol=tol, max_iter=max_iter, workers=workers)
+
+
+def ensemble_gram(HXf: torch.Tensor, y: torch.Tensor, r_inv: torch.Tensor,
+                  prior: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ensemble-space precision and right-hand side of :func:`etkf_weights` (no checks):
+
+        A = prior I + C Y'   [..., m, m],   Cd = C (y - ym)   [..., m, 1],   C = Y'^T R^-1,
+
+    prior = (m - 1) / rho, a float or a batch-shaped tensor; rows with r_inv = 0 are masked out of Y' and y.
+    """
+    observed = r_inv > 0
+    ym = HXf.mean(dim=-1)
+    # Masking (rather than relying on 0 * value) keeps non-finite padding out.
+    Yp = torch.where(observed[..., None], HXf - ym[..., None], 0.0)
+    innovation = torch.where(observed, y - ym, 0.0)
+    C = Yp.mT * r_inv[..., None, :]
+    eye = torch.eye(HXf.shape[-1], dtype=HXf.dtype, device=HXf.device)
+    scale = prior if isinstance(prior, float) else prior[..., None, None]
+    return C @ Yp + scale * eye, C @ innovation[..., None]
+
+
+def square_root(A: torch.Tensor, Cd: torch.Tensor, prior: float | torch.Tensor, *, solver: str = "eigh",
+                warm_start: torch.Tensor | None = None, tol: float | None = None, max_iter: int = 30,
+                workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(w [..., m], W [..., m, m]) of :func:`etkf_weights` from its Gram stage (A, Cd) and prior = (m - 1) / rho,
+    by ``solver`` (no checks)."""
+    k = A.shape[-1] - 1
+    if solver == "eigh":
+        w, W = _eigh_weights(A, Cd, k, workers)
+    elif solver == "cholesky":
+        w, W = _cholesky_weights(A, Cd, k)
+    else:
+        w, W = _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers)
+    return w[..., 0], W
+
+
+def apply_transform(Xf: torch.Tensor, w: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """Xa = xm + X' (w 1^T + W) for Xf [..., n, m], w [..., m], W [..., m, m] (no checks)."""
+    xm = Xf.mean(dim=-1, keepdim=True)
+    return xm + (Xf - xm) @ (w[..., :, None] + W)
+
+
+def _eigh_weights(A, Cd, k, workers):
+    """Symmetric root: A = V diag(d) V^T, w = V diag(1/d) V^T Cd, W = V diag(sqrt(k/d)) V^T."""
+    d, V = batched_eigh(0.5 * (A + A.mT), workers)
+    w = V @ ((V.mT @ Cd) / d[..., None])
+    W = (V * torch.sqrt(k / d)[..., None, :]) @ V.mT
+    return w, W
+
+
+def _cholesky_weights(A, Cd, k):
+    """Cholesky root: A = L L^T, w = A^-1 Cd, W = sqrt(k) L^-T R (R rotates u = 1/sqrt(m) to v = L^T 1 / |L^T 1|).
+
+    R = I + K + K^2 / (1 + c) with K = v u^T - u v^T, c = u^T v, is the rank-2 update R = I + v p^T + u q^T,
+    p = (1 + c / (1 + c)) u - v / (1 + c), q = -(u + v) / (1 + c), so W = sqrt(k) (L^-T + (L^-T v) p^T +
+    (L^-T u) q^T): one triangular inverse and two rank-1 updates, no m x m assembly of R.
+    """
+    m = A.shape[-1]
+    L = torch.linalg.cholesky(A)
+    w = torch.cholesky_solve(Cd, L)
+    v = L.sum(dim=-2)[..., :, None]                   # L^T 1 (column sums)
+    v = v / torch.linalg.vector_norm(v, dim=-2, keepdim=True)
+    u = torch.full_like(v, 1 / math.sqrt(m))
+    alpha = 1 / (1 + (u * v).sum(dim=-2, keepdim=True))
+    eye = torch.eye(m, dtype=A.dtype, device=A.device).expand_as(A)
+    LiT = torch.linalg.solve_triangular(L.mT, eye, upper=True)
+    p = (2 - alpha) * u - alpha * v                   # 1 + c / (1 + c) = 2 - 1 / (1 + c)
+    W = torch.baddbmm(LiT.reshape(-1, m, m), (LiT @ v).reshape(-1, m, 1), p.reshape(-1, 1, m))
+    W = torch.baddbmm(W, (LiT @ u).reshape(-1, m, 1), (-alpha * (u + v)).reshape(-1, 1, m))
+    return w, math.sqrt(k) * W.reshape(A.shape)
+
+
+def _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers):
+    """W = sqrt(k) S, w = S S^T Cd with S^T A S = I from :func:`inverse_sqrt`; eigh where it fails.
+
+    ``prior`` = k / rho (a float or a batch-shaped tensor) is lambda_min(A), on the eigenvector 1
+    (C Y' >= 0 and C Y' 1 = 0).
+    """
+    m = A.shape[-1]
+    if warm_start is None:
+        # the known lambda_min sets the step scaling of inverse_sqrt (fewer iterations)
+        S, _, converged = inverse_sqrt(A, None, tol, max_iter, lower=prior)
+    else:
+        X = warm_start / math.sqrt(k)
+        # X0 = P X P + prior^-1/2 1 1^T / m: 1 becomes an eigenvector of X0 and X0^T with A^-1/2's
+        # eigenvalue, so S 1 = X0 1 and the mean stays preserved whatever the warm start holds.
+        X0 = X - X.mean(dim=-2, keepdim=True) - X.mean(dim=-1, keepdim=True) + X.mean(dim=(-2, -1), keepdim=True)
+        root = 1 / math.sqrt(prior) if isinstance(prior, float) else prior.rsqrt()[..., None, None]
+        S, _, converged = inverse_sqrt(A, X0 + root / m, tol, max_iter)
+    failed = ~converged
+    if bool(failed.any()):
+        idx = failed.nonzero(as_tuple=True)
+        Af = A.expand(S.shape)[idx]
+        d, V = batched_eigh(0.5 * (Af + Af.mT), workers)
+        S = S.index_put(idx, (V * d.rsqrt()[..., None, :]) @ V.mT)
+    w = S @ (S.mT @ Cd)
+    return w, math.sqrt(k) * S
+
+
+def etkf_analysis(
+    Xf: torch.Tensor,
+    HXf: torch.Tensor,
+    y: torch.Tensor,
+    r_inv: torch.Tensor,
+    inflation: float | torch.Tensor = 1.0,
+    validate: bool = True,
+    *,
+    solver: str = "eigh",
+    warm_start: torch.Tensor | None = None,
+    tol: float | None = None,
+    max_iter: int = 30,
+    workers: int | None = None,
+    return_transform: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """ETKF analysis ensemble (Hunt et al. 2007, eq. 25).
+
+        Xa = xm + X' (w 1^T + W)
+
+    with xm the member mean of Xf, X' = Xf - xm, and (w, W) from
+    :func:`etkf_weights`.  For a linear H with HXf = H Xf this is the exact
+    Kalman update of the Gaussian (xm, B = rho X' X'^T / (m - 1)) by the rows
+    with r_inv > 0: mean xm + K (y - H xm) and covariance
+    (1 / (m - 1)) Xa' Xa'^T = (I - K H) B, K = B H^T (H B H^T + R)^-1,
+    for any m (also m - 1 < n) and every solver.  State rows that are zero in Xf stay zero.
+
+    Parameters
+    ----------
+    Xf : [..., n, m] forecast ensemble, members in columns.
+    HXf : [..., p, m] the same members in observation space.
+    y : [..., p] observations.
+    r_inv : [..., p] diagonal of R^-1, >= 0 (0 ignores the row).
+    inflation : rho >= 1, float or tensor broadcastable to the batch dims.
+    validate, solver, warm_start, tol, max_iter, workers : see :func:`etkf_weights`.
+    return_transform : also return W, the ``warm_start`` of the next frame's call.
+
+    Returns
+    -------
+    Xa : [..., n, m] analysis ensemble (batch dims broadcast over the inputs).
+    W : [..., m, m] the perturbation transform, only with ``return_transform``.
+    """
+    if Xf.ndim < 2:
+        raise ValueError(f"Xf must be [..., n, m], got shape {tuple(Xf.shape)}")
+    if HXf.ndim < 2 or HXf.shape[-1] != Xf.shape[-1]:
+        raise ValueError(
+            f"HXf must be [..., p, m] with m={Xf.shape[-1]} members like Xf, "
+            f"got shape {tuple(HXf.shape)}"
+        )
+    if Xf.dtype != HXf.dtype:
+        raise ValueError(f"Xf dtype {Xf.dtype} does not match HXf dtype {HXf.dtype}")
+    w, W = etkf_weights(HXf, y, r_inv, inflation, validate, solver=solver, warm_start=warm_start,
+                        tol=tol, max_iter=max_iter, workers=workers)
+    _batch_shape([("HXf, y, r_inv, inflation", W.shape[:-2]), ("Xf", Xf.shape[:-2])])
+    Xa = apply_transform(Xf, w, W)
+    return (Xa, W) if return_transform else Xa
+
+
+def analysis_flops(
+    B: int, n: int, p: int, m: int, solver: str = "eigh", iterations: int = 0, warm_start: bool = False
+) -> float:
+    """Cost model (flop) of B ETKF analyses of n state rows, p observations and m members.
+
+    Common to all solvers: Gram C Y' 2 p m^2, C (y - ym) 2 p m, update X' (w 1^T + W) 2 n m^2.
+    Per solver, the products the code does (O(m^2) elementwise work and masks left out):
+
+        eigh            eigh with vectors ~9 m^3, W = (V diag) V^T 2 m^3, w = V (V^T Cd / d) 4 m^2
+        cholesky        Cholesky m^3 / 3, L^-T (triangular solve, m right-hand sides) m^3, the rank-2 update
+                        of L^-T 4 m^2 (left out), w by two triangular solves 2 m^2
+        newton_schulz   3 GEMMs per iteration 6 m^3 x iterations, w = S (S^T Cd) 4 m^2;
+                        a warm start adds X0^T A X0 4 m^3 and S = X0 Z 2 m^3
+
+    ``iterations`` is the number of Newton-Schulz iterations the batch ran (the slowest entry:
+    frozen entries still go through the batched GEMMs); entries that fall back to eigh add the
+    eigh cost, not counted here.  The eigh line forms W only, never P~a.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    common = 2 * p * m * m + 2 * p * m + 2 * n * m * m
+    if solver == "eigh":
+        own = 9 * m**3 + 2 * m**3 + 4 * m * m
+    elif solver == "cholesky":
+        own = m**3 / 3 + m**3 + 2 * m * m
+    else:
+        own = 6 * m**3 * iterations + 4 * m * m + (6 * m**3 if warm_start else 0)
+    return float(B * (common + own))
+
+
+def solve_filter_dare(
+    A: torch.Tensor,
+    C: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    tol: float = 1e-12,
+    max_iter: int = 60,
+) -> tuple[torch.Tensor, int]:
+    """Stationary one-step prediction error covariance of a linear-Gaussian system.
+
+    For x_{k+1} = A x_k + v_k, y_k = C x_k + w_k, Cov v = Q (PSD, may be
+    singular), Cov w = R (positive definite), solves the filtering DARE
+
+        Sigma = A Sigma A^T + Q - A Sigma C^T (C Sigma C^T + R)^-1 C Sigma A^T
+
+    (the control DARE of the dual pair (A^T, C^T), i.e.
+    ``scipy.linalg.solve_discrete_are(A.T, C.T, Q, R)``) with the
+    structure-preserving doubling algorithm: G = C^T R^-1 C, A_0 = A^T,
+    G_0 = G, H_0 = Q and
+
+        A_{k+1} = A_k (I + G_k H_k)^-1 A_k
+        G_{k+1} = G_k + A_k (I + G_k H_k)^-1 G_k A_k^T
+        H_{k+1} = H_k + A_k^T H_k (I + G_k H_k)^-1 A_k
+
+    H_k converges quadratically to Sigma when (A, C) is detectable and
+    (A, Q^(1/2)) stabilizable.  Iteration stops once
+    ||H_{k+1} - H_k||_F <= tol ||H_{k+1}||_F; the default tol suits float64,
+    float32 needs about 1e-6.
+
+    Parameters
+    ----------
+    A : [n, n], C : [p, n], Q : [n, n], R : [p, p], one floating dtype and device.
+
+    Returns
+    -------
+    Sigma : [n, n] symmetric solution.
+    iterations : number of doubling steps taken.
+
+    Raises
+    ------
+    RiccatiError
+        R is not positive definite, an iterate is singular or non-finite, or
+        the iteration has not converged after max_iter steps.
+    """
+    n = A.shape[-1]
+    if A.ndim != 2 or A.shape[0] != n:
+        raise ValueError(f"A must be [n, n], got shape {tuple(A.shape)}")
+    if C.ndim != 2 or C.shape[1] != n:
+        raise ValueError(f"C must be [p, n] with n={n}, got shape {tuple(C.shape)}")
+    p = C.shape[0]
+    if Q.shape != (n, n):
+        raise ValueError(f"Q must be [n, n] with n={n}, got shape {tuple(Q.shape)}")
+    if R.shape != (p, p):
+        raise ValueError(f"R must be [p, p] with p={p}, got shape {tuple(R.shape)}")
+    for name, t in (("C", C), ("Q", Q), ("R", R)):
+        if t.dtype != A.dtype:
+            raise ValueError(f"{name} dtype {t.dtype} does not match A dtype {A.dtype}")
+    if max_iter < 1:
+        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+
+    L, info = torch.linalg.cholesky_ex(0.5 * (R + R.mT))
+    if int(info) != 0:
+        raise RiccatiError(
+            "innovation covariance is singular: R is not positive definite "
+            "(zero or negative measurement-noise variance)"
+        )
+    Rc = torch.linalg.solve_triangular(L, C, upper=False)
+    eye = torch.eye(n, dtype=A.dtype, device=A.device)
+    Ak, Gk, Hk = A.mT, Rc.mT @ Rc, 0.5 * (Q + Q.mT)
+
+    rel = float("nan")
+    for it in range(1, max_iter + 1):
+        # One factorization of I + G_k H_k serves both right-hand sides.
+        Z, info = torch.linalg.solve_ex(eye + Gk @ Hk, torch.cat((Ak, Gk @ Ak.mT), dim=-1))
+        if int(info) != 0:
+            raise RiccatiError(
+                f"I + G_k H_k is singular at iteration {it} "
+                f"(last relative change {rel:.3e})"
+            )
+        ZA, ZG = Z[:, :n], Z[:, n:]
+        H_next = Hk + Ak.mT @ Hk @ ZA
+        # The doubling keeps G_k, H_k symmetric in exact arithmetic; enforcing it
+        # stops rounding asymmetry from being squared at every step.
+        H_next = 0.5 * (H_next + H_next.mT)
+        G_next = Gk + Ak @ ZG
+        Gk = 0.5 * (G_next + G_next.mT)
+        Ak = Ak @ ZA
+        rel = float(torch.linalg.matrix_norm(H_next - Hk) / torch.linalg.matrix_norm(H_next))
+        Hk = H_next
+        # An inf or NaN anywhere in H_{k+1} makes rel NaN.
+        if not math.isfinite(rel):
+            raise RiccatiError(
+                f"non-finite iterate at iteration {it} (last relative change {rel:.3e})"
+            )
+        if rel <= tol:
+            return Hk, it
+    raise RiccatiError(
+        f"no convergence after {max_iter} iterations (last relative change {rel:.3e}, tol {tol:.1e})"
+    )
+
+
+def kalman_gain(Sigma: torch.Tensor, C: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Kalman gain of a prediction error covariance.
+
+        K = Sigma C^T (C Sigma C^T + R)^-1
+
+    solved with a Cholesky factor of the innovation covariance S = C Sigma C^T + R.
+    Shapes: Sigma [..., n, n], C [..., p, n], R [..., p, p] -> K [..., n, p].
+
+    Raises
+    ------
+    RiccatiError
+        The innovation covariance S is not positive definite.
+    """
+    S = C @ Sigma @ C.mT + R
+    L, info = torch.linalg.cholesky_ex(0.5 * (S + S.mT))
+    if bool((info != 0).any()):
+        raise RiccatiError(
+            "innovation covariance C Sigma C^T + R is singular (check R is positive definite)"
+        )
+    # S symmetric: K^T = S^-1 (Sigma C^T)^T.
+    return torch.cholesky_solve(C @ Sigma.mT, L).mT

@@ -1,0 +1,59 @@
+"""TensorBoard monitoring of a run (torch.utils.tensorboard.SummaryWriter in the run dir)."""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import torch
+from torch.utils.tensorboard import SummaryWriter
+
+
+class RunLogger:
+    """Scalars per frame (coherent energy, running mean after burn-in, residual variance), step time,
+    controller scalars, residual-phase images and, at close, the run's hparams and final metrics."""
+
+    def __init__(self, run_dir: str, burn_in: int):
+        self.writer = SummaryWriter(log_dir=run_dir)
+        self.burn_in = burn_in
+        self._sum, self._count = 0.0, 0
+
+    def frames(self, k0: int, sigma2: torch.Tensor, ms_per_step: float, extra: Mapping[str, torch.Tensor]) -> None:
+        """Log frames k0 .. k0 + len(sigma2) - 1 (sigma2 on the CPU)."""
+        w = self.writer
+        for i, s in enumerate(sigma2.tolist()):
+            k = k0 + i
+            e = math.exp(-s)
+            w.add_scalar("coherent_energy/frame", e, k)
+            w.add_scalar("residual_variance/frame", s, k)
+            if k >= self.burn_in:
+                self._sum, self._count = self._sum + e, self._count + 1
+                w.add_scalar("coherent_energy/running_mean", self._sum / self._count, k)
+        k_last = k0 + len(sigma2) - 1
+        w.add_scalar("time/ms_per_step", ms_per_step, k_last)
+        for name, value in extra.items():
+            w.add_scalar(f"controller/{name}", float(value), k_last)
+
+    def profiler(self, k: int, profiler, truth: Mapping[str, float]) -> None:
+        """The turbulence parameters in force (truth) next to the profiler's last estimate (the logger may know the
+        truth; the laws may not)."""
+        w = self.writer
+        for name, value in truth.items():
+            w.add_scalar(f"turbulence/{name}_true", float(value), k)
+        last = getattr(profiler, "last", None)
+        if last:
+            for name in ("r0", "wind_scale", "noise_variance"):
+                w.add_scalar(f"turbulence/{name}_estimate", float(last[name]), k)
+
+    def estimate(self, k: int, error_rms: torch.Tensor) -> None:
+        """RMS error (rad, piston removed) of the law's prediction of phi_k at the actuators."""
+        self.writer.add_scalar("controller/error_rms", float(error_rms), k)
+
+    def image(self, k: int, residual: torch.Tensor, pupil: torch.Tensor) -> None:
+        """Residual phase over the pupil, piston removed, scaled to [0, 1] (0.5 = zero phase)."""
+        r = torch.where(pupil, residual - residual[pupil].mean(), torch.zeros_like(residual))
+        scale = 2 * r.abs().max().clamp(min=1e-12)
+        self.writer.add_image("residual_phase", (r / scale + 0.5).float().cpu(), k, dataformats="HW")
+
+    def close(self, hparams: Mapping, metrics: Mapping[str, float]) -> None:
+        self.writer.add_hparams(dict(hparams), {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")
+        self.writer.close()

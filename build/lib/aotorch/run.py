@@ -1,0 +1,213 @@
+"""One experiment: validated config -> system -> turbulence model -> controller -> loop -> TensorBoard + summary.json.
+
+This is the one place where config fields become the plain arguments of the physics components.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import math
+import os
+import time
+from typing import Any, Callable, Mapping, NamedTuple
+
+import torch
+
+from .atmosphere import FrozenFlowAtmosphere, ramp_progress
+from .cache import Cache, fingerprint, write_json_atomic
+from .config import RunConfig, parse_config, plain
+from .controllers import CONTROLLERS, build_controller
+from .controllers.base import Controller
+from .dm import DeformableMirror
+from .geometry import build_geometry
+from .logger import RunLogger
+from .loop import run_loop
+from .memory import check_memory
+from .metrics import coherent_energy
+from .profiler import EstimatedProfiler, OracleProfiler
+from .schema import ConfigError
+from .system import Plant, System
+from .turbulence_model import TurbulenceModel, build_model
+from .wfs import FriedModel, ShackHartmann
+
+log = logging.getLogger("aotorch")
+
+
+@contextlib.contextmanager
+def arguments_of(group: str, schema: Any, renames: Mapping[str, str] | None = None):
+    """Re-raise a component's ValueError ('<argument> ...', the argument named like the field of ``schema`` or
+    mapped by ``renames``) as a ConfigError naming ``<group>.<field>``; other ValueErrors name the group."""
+    renames = dict(renames or {})
+    known = {f.name for f in dataclasses.fields(schema)} | set(renames)
+    try:
+        yield
+    except ValueError as err:
+        message = str(err)
+        head, _, rest = message.partition(" ")
+        arg = head.rstrip(":")
+        if arg in known:
+            raise ConfigError(f"{group}.{renames.get(arg, arg)}: {rest}") from None
+        raise ConfigError(f"{group}: {message}") from None
+
+
+def build_system(run: RunConfig) -> System:
+    """The plant and atmosphere of a validated run config, on ``sim.device`` in ``sim.dtype``."""
+    device, dtype = run.sim.torch_device, run.sim.torch_dtype
+    t, a = run.telescope, run.atmosphere
+    check_memory(run, run.sim.max_memory_gb)
+    with arguments_of("telescope", t):
+        geometry = build_geometry(t.diameter, t.n_subaps, t.pixels_per_subap, t.transmission_threshold)
+    with arguments_of("atmosphere", a, {"directions_deg": "directions", "dt": "frequency"}):
+        change = a.change
+        schedule = None if change is None else {"at_step": change.at_step, "r0": change.r0,
+                                                "wind_scale": change.wind_scale, "ramp_steps": change.ramp_steps}
+        atmosphere = FrozenFlowAtmosphere(
+            n_pix=geometry.n_pix, pixel_scale=geometry.pixel_scale, r0=a.r0, L0=a.L0, speeds=a.speeds,
+            directions_deg=a.directions, fractions=a.fractions, dt=a.dt, seed=run.sim.seed, device=device,
+            dtype=dtype, schedule=schedule)
+    with arguments_of("sim", run.sim, {"directory": "cache_dir"}):
+        cache = Cache(run.sim.cache_dir)
+    with arguments_of("dm", run.dm, {"dm_fit": "fit"}):
+        plant = Plant(geometry=geometry, wfs=ShackHartmann(geometry, device, dtype, run.wfs.model),
+                      fried=FriedModel(geometry, device, dtype), dm=DeformableMirror(geometry, run.dm.coupling, device,
+                                                                                    dtype),
+                      noise_variance=run.wfs.noise_variance, dm_fit=run.dm.fit or "interpolate", L0=a.L0,
+                      device=device, dtype=dtype, cache=cache)
+    return System(plant=plant, atmosphere=atmosphere)
+
+
+def build_turbulence_model(run: RunConfig, plant: Plant) -> TurbulenceModel:
+    """The run's shared turbulence model (``model`` group, the configured atmosphere as its prior)."""
+    m = run.model
+    with arguments_of("model", m, {"kind": "driving_noise", "a": "ar1"}):
+        return build_model(m.driving_noise, plant.geometry, run.atmosphere.prior(), m.ar1, m.horizon, plant.device,
+                           plant.dtype, m.sampler)
+
+
+def noise_schedule(run: RunConfig) -> Callable[[int], float]:
+    """The true WFS noise variance at frame k: the configured one, moving to ``atmosphere.change.noise_variance``
+    (a guide-star flux change) with the change's step or ramp."""
+    n0, change = run.wfs.noise_variance, run.atmosphere.change
+    if change is None or change.noise_variance is None:
+        return lambda k: n0
+    n1, at, ramp = change.noise_variance, change.at_step, change.ramp_steps
+    return lambda k: n0 + ramp_progress(k, at, ramp) * (n1 - n0)
+
+
+def build_profiler(run: RunConfig, system: System):
+    """The run's profiler: the oracle (reads the simulator's schedule) or the estimator (sees the plant only)."""
+    p = run.profiler
+    if p.name == "oracle":
+        return OracleProfiler(system.atmosphere, noise_schedule(run), run.wfs.noise_variance)
+    with arguments_of("profiler", p):
+        return EstimatedProfiler(system.plant, run.atmosphere.prior(), p.window, p.interval, p.warmup, p.tolerance,
+                                 p.lags)
+
+
+class Built(NamedTuple):
+    system: System
+    model: TurbulenceModel | None
+    controller: Controller
+
+
+def build_run(run: RunConfig) -> Built:
+    """System, shared turbulence model (Kalman-type laws only) and controller of a validated run config."""
+    system = build_system(run)
+    model = build_turbulence_model(run, system.plant) if CONTROLLERS[run.controller.name].cls.needs_model else None
+    return Built(system, model, build_controller(system.plant, run.controller, model=model, seed=run.sim.seed))
+
+
+def setup_id(run: RunConfig) -> str:
+    """Fingerprint of everything but the control law, its turbulence model and the bookkeeping (telescope,
+    atmosphere with its change, WFS, DM, steps, burn-in, seed, dtype): the report pairs losses by it."""
+    cfg = plain(run)
+    for group in ("controller", "model"):
+        cfg.pop(group)
+    for key in ("progress", "log_interval", "image_interval", "cache_dir", "device", "divergence_windows",
+                "max_memory_gb", "threads"):
+        cfg["sim"].pop(key)
+    return fingerprint(cfg)[:16]
+
+
+def model_id(run: RunConfig) -> str:
+    """Fingerprint of the turbulence model group (laws on the same model_id share (a, Q))."""
+    return fingerprint(plain(run)["model"])[:16]
+
+
+def default_threads(concurrent_jobs: int = 1) -> int:
+    """Threads per run: the cores this process may use, shared by the jobs that run at once (at least 1)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores // max(1, concurrent_jobs))
+
+
+def set_threads(threads: int) -> None:
+    """torch intra-op threads and the BLAS / OpenMP pools (threadpoolctl) of this process."""
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(threads)
+    threadpool_limits(limits=threads)
+
+
+def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str, Any]:
+    """Run the experiment described by ``cfg`` (a RunConfig, or a composed config to validate), writing into
+    ``run_dir``.
+
+    Validation (ConfigError) happens before anything is written; summary.json is written last, atomically.
+    Returns the summary.
+    """
+    run = cfg if isinstance(cfg, RunConfig) else parse_config(cfg)
+    sim = run.sim
+    if sim.threads is not None:
+        set_threads(sim.threads)
+    t0 = time.perf_counter()
+    if sim.steps == 0:
+        system = build_system(run)
+        summary = _summary_head(run, system)
+        write_json_atomic(os.path.join(run_dir, "summary.json"), summary)
+        return summary
+    system, _, controller = build_run(run)
+    summary = _summary_head(run, system)
+    summary["build_s"] = time.perf_counter() - t0
+    log.info("built %s / %s in %.2f s", run.telescope.name, run.controller.name, summary["build_s"])
+    profiler = build_profiler(run, system)
+    logger = RunLogger(run_dir, sim.burn_in)
+    try:
+        result = run_loop(system, controller, sim.steps, seed=sim.seed, log_interval=sim.log_interval,
+                          image_interval=sim.image_interval, logger=logger, progress=sim.progress,
+                          divergence_windows=sim.divergence_windows, profiler=profiler,
+                          noise_variance=noise_schedule(run))
+    except BaseException:
+        logger.writer.close()          # what was logged stays readable; no summary.json
+        raise
+    s2 = result.sigma2[sim.burn_in:].double()
+    mean_s2 = float(s2.mean())
+    summary.update({
+        "coherent_energy": float(coherent_energy(s2).mean()),
+        "coherent_energy_marechal": math.exp(-mean_s2),
+        "residual_variance": mean_s2,
+        "open_loop_variance": float(result.open_loop[sim.burn_in:].double().mean()),
+        "wall_s": result.wall_s, "ms_per_step": result.ms_per_step,
+        "ms_per_step_median_window": result.ms_per_step_median_window,
+    })
+    summary.update(controller.summary())
+    summary.update(profiler.summary())
+    if CONTROLLERS[run.controller.name].cls.needs_model:
+        summary["model_id"] = model_id(run)
+    hparams = {"telescope": run.telescope.name, "controller": run.controller.name,
+               "noise_variance": run.wfs.noise_variance, "steps": sim.steps, "seed": sim.seed}
+    hparams.update({k: v for k, v in plain(run)["controller"].items() if isinstance(v, (int, float, str, bool))})
+    logger.close(hparams, {k: summary[k] for k in ("coherent_energy", "residual_variance", "ms_per_step")})
+    write_json_atomic(os.path.join(run_dir, "summary.json"), summary)
+    log.info("%d frames in %.2f s (%.3g ms per frame): coherent energy %.6g", sim.steps, result.wall_s,
+             result.ms_per_step, summary["coherent_energy"])
+    return summary
+
+
+def _summary_head(run: RunConfig, system: System) -> dict[str, Any]:
+    g = system.plant.geometry
+    return {"telescope": run.telescope.name, "controller": run.controller.name, "n_actuators": g.n_actuators,
+            "n_subaps": g.n_valid_subaps, "n": g.n_state, "p": g.n_slopes, "n_pix": g.n_pix, "steps": run.sim.steps,
+            "burn_in": run.sim.burn_in, "seed": run.sim.seed, "device": str(system.plant.device),
+            "dtype": run.sim.dtype, "noise_variance": run.wfs.noise_variance, "setup_id": setup_id(run),
+            "threads": torch.get_num_threads()}

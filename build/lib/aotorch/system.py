@@ -1,0 +1,107 @@
+"""The simulated SCAO system: the plant a control law knows, and the atmosphere only the loop sees."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import torch
+
+from .atmosphere import FrozenFlowAtmosphere
+from .cache import Cache, announced, fingerprint
+from .dm import DeformableMirror
+from .geometry import Geometry
+from .wfs import FriedModel, ShackHartmann, corner_matrix
+
+DM_FITS = ("interpolate", "minimum_variance")
+
+
+@dataclass
+class Plant:
+    """Everything a control law may know: the geometry, the WFS and its Fried model D, the DM, the nominal WFS
+    noise variance (rad^2 per slope, as calibrated), the DM fit, the offline-results cache, device and dtype.
+    Never the turbulence itself.
+
+    Parameters
+    ----------
+    dm_fit : ``interpolate`` | ``minimum_variance`` (see :attr:`fit_matrix`).
+    L0 : the outer scale (m) the minimum-variance fit assumes.
+    cache : where offline results (DM fit, Riccati gains) are kept; ``Cache(None)`` computes every time.
+    """
+
+    geometry: Geometry
+    wfs: ShackHartmann
+    fried: FriedModel
+    dm: DeformableMirror
+    noise_variance: float
+    dm_fit: str
+    L0: float
+    device: torch.device
+    dtype: torch.dtype
+    cache: Cache = field(default_factory=lambda: Cache(None))
+
+    def __post_init__(self):
+        if self.dm_fit not in DM_FITS:
+            raise ValueError(f"dm_fit must be one of {', '.join(DM_FITS)}, got {self.dm_fit!r}")
+
+    @cached_property
+    def pupil(self) -> torch.Tensor:
+        """[n_pix, n_pix] bool pupil mask on the device."""
+        return torch.as_tensor(self.geometry.pupil, device=self.device)
+
+    @cached_property
+    def pupil_index(self) -> torch.Tensor:
+        """[n_pupil] flat indices of the pupil pixels (integer indexing needs no host sync on a GPU)."""
+        return torch.as_tensor(np.flatnonzero(self.geometry.pupil), device=self.device)
+
+    @cached_property
+    def interaction_matrix(self) -> torch.Tensor:
+        """M_int = S N [p, n_act], the true slopes of each actuator poke."""
+        return self.dm.interaction_matrix(self.wfs)
+
+    @cached_property
+    def _corner_influence(self) -> torch.Tensor:
+        """C H^T [n_subaps+1, n_subaps+1]: commands on the actuator grid -> DM surface at the subaperture corners,
+        along one axis (:func:`aotorch.wfs.corner_matrix`)."""
+        return corner_matrix(self.geometry, self.device, self.dtype) @ self.dm.h1d.T
+
+    def dm_slopes(self, u: torch.Tensor) -> torch.Tensor:
+        """S N u [p]: the WFS slopes of the DM surface of commands u [n_act] (= M_int u). For the Fried WFS the
+        surface is needed only at the corners, (C H^T) U (C H^T)^T: two [n_subaps+1]^2 products instead of the
+        n_pix^2 surface (the same linear map, to rounding)."""
+        if self.wfs.model != "fried":
+            return self.wfs.slopes(self.dm.surface(u))
+        na = self.geometry.n_subaps + 1
+        grid = u.new_zeros(na * na)
+        grid[self.dm.actuator_index] = u
+        Hc = self._corner_influence
+        corners = (Hc @ grid.reshape(na, na) @ Hc.T).reshape(-1)
+        return self.fried.apply(corners[self.dm.actuator_index])
+
+    def fit_key(self) -> str:
+        """Fingerprint of everything the minimum-variance fit depends on: the geometry, the coupling and L0."""
+        return fingerprint("fit", 2, self.geometry, self.dm.coupling, self.L0)
+
+    @cached_property
+    def fit_matrix(self) -> torch.Tensor:
+        """F [n_act, n_act]: phase at the actuators -> commands, by ``dm_fit``: ``interpolate``
+        (DeformableMirror.fit_matrix) or ``minimum_variance`` (DeformableMirror.minimum_variance_fit, cached under
+        a fingerprint of the geometry, the coupling and L0)."""
+        if self.dm_fit == "interpolate":
+            return self.dm.fit_matrix()
+        g = self.geometry
+        flop = 2 * int(g.pupil.sum()) * g.n_actuators ** 2
+        compute = lambda: self.dm.minimum_variance_fit(self.L0)      # noqa: E731
+        if flop > 1e10:
+            compute = announced(f"computing the minimum-variance DM fit of {g.n_actuators} actuators ({flop:.1e} "
+                                f"flop, about {flop / 3e9:.0f} s on 2 cores; cached)", compute)
+        fit, _ = self.cache.get("fit", self.fit_key(), compute)
+        return fit.to(self.device, self.dtype)
+
+
+@dataclass
+class System:
+    """The plant and the atmosphere that drives it (the loop owns both; a law receives only ``plant``)."""
+
+    plant: Plant
+    atmosphere: FrozenFlowAtmosphere

@@ -1,0 +1,36 @@
+"""A non-editable install finds its configs: the wheel ships conf/ inside the package, and ``python -m aotorch``
+runs from any directory (issue: 'Primary config directory not found' after ``pip install .``)."""
+from __future__ import annotations
+
+import glob
+import subprocess
+import sys
+import venv
+import zipfile
+
+from conftest import REPO
+
+
+def test_the_wheel_ships_the_configs_and_runs_from_another_directory(tmp_path):
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "-q",
+                    "-w", str(wheels)], check=True, capture_output=True, timeout=300)
+    (wheel,) = glob.glob(str(wheels / "aotorch-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for path in (REPO / "conf").rglob("*.yaml"):
+        assert f"aotorch/conf/{path.relative_to(REPO / 'conf')}" in names, path
+    env_dir = tmp_path / "venv"
+    venv.create(env_dir, system_site_packages=True, with_pip=False)     # torch etc. from this interpreter
+    python = str(env_dir / "bin" / "python")
+    subprocess.run([python, "-m", "pip", "install", "--no-deps", "-q", wheel], check=True, capture_output=True,
+                   timeout=300)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    where = subprocess.run([python, "-c", "import aotorch; print(aotorch.__file__)"], cwd=elsewhere,
+                           capture_output=True, text=True, check=True).stdout
+    assert str(env_dir) in where                       # the installed copy, not the checkout
+    proc = subprocess.run([python, "-m", "aotorch", "sim.steps=20", "sim.burn_in=2", "sim.progress=false",
+                           "sim.threads=1"], cwd=elsewhere, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "coherent_energy=" in proc.stdout
+    assert glob.glob(str(elsewhere / "runs" / "*" / "*" / "summary.json"))   # results under the launch directory
