@@ -19,6 +19,7 @@ import numpy as np
 import scipy.integrate
 import scipy.special
 import torch
+from scipy.fft import next_fast_len
 
 __all__ = [
     "von_karman_psd",
@@ -73,14 +74,16 @@ def von_karman_psd(f, r0: float, L0: float):
         c = \frac{(\tfrac{24}{5}\Gamma(\tfrac65))^{5/6}\,\Gamma(\tfrac{11}{6})^2}{2\pi^{11/3}}
           \approx 0.02290
 
-    Args:
-        f: spatial frequency modulus (cycles / m), tensor of any shape (plain
-            arithmetic, so numpy arrays and floats work too).
-        r0: Fried parameter (m).
-        L0: outer scale (m).
+    Parameters
+    ----------
+    f : spatial frequency modulus (cycles / m), tensor of any shape (plain
+        arithmetic, so numpy arrays and floats work too).
+    r0 : Fried parameter (m).
+    L0 : outer scale (m).
 
-    Returns:
-        W(f), same shape, dtype and device as ``f``.
+    Returns
+    -------
+    W(f), same shape, dtype and device as ``f``.
     """
     return _PSD_CONST * r0 ** (-5.0 / 3.0) * (f * f + L0 ** -2.0) ** (-11.0 / 6.0)
 
@@ -101,15 +104,17 @@ def von_karman_covariance(r, r0: float, L0: float):
 
     Evaluated with ``scipy.special.kv`` in float64 on the CPU.
 
-    Args:
-        r: separations (m), any shape; |r| is used (B is even).
-            A torch tensor gives a torch tensor of the same dtype and device;
-            a numpy array gives a numpy float64 array, a float a np.float64.
-        r0: Fried parameter (m).
-        L0: outer scale (m).
+    Parameters
+    ----------
+    r : separations (m), any shape; |r| is used (B is even).
+        A torch tensor gives a torch tensor of the same dtype and device;
+        a numpy array gives a numpy float64 array, a float a np.float64.
+    r0 : Fried parameter (m).
+    L0 : outer scale (m).
 
-    Returns:
-        B(r), same shape as ``r``.
+    Returns
+    -------
+    B(r), same shape as ``r``.
     """
     is_torch = isinstance(r, torch.Tensor)
     r_np = r.detach().cpu().to(torch.float64).numpy() if is_torch else np.asarray(r, dtype=np.float64)
@@ -131,14 +136,16 @@ def von_karman_structure_function(r, r0: float, L0: float):
     :math:`\log_{10}(B(0)/D(r))` significant digits are lost at tiny r
     (3 of 16 at r = 1 cm, r0 = 0.525 m, L0 = 25 m).
 
-    Args:
-        r: separations (m), any shape; same type rules as
-            :func:`von_karman_covariance`.
-        r0: Fried parameter (m).
-        L0: outer scale (m).
+    Parameters
+    ----------
+    r : separations (m), any shape; same type rules as
+        :func:`von_karman_covariance`.
+    r0 : Fried parameter (m).
+    L0 : outer scale (m).
 
-    Returns:
-        D(r), same shape and type as ``r``.
+    Returns
+    -------
+    D(r), same shape and type as ``r``.
     """
     b0 = (L0 / r0) ** (5.0 / 3.0) * _COV_CONST * _XK_AT_ZERO
     return 2.0 * (b0 - von_karman_covariance(r, r0, L0))
@@ -158,10 +165,11 @@ def piston_removed_variance(D: float, r0: float, L0: float) -> float:
     segments of width 1/D up to f = 400/D leaves a neglected tail below
     1e-12 relative.  About 21.80 rad^2 for D = 8 m, r0 = 0.525 m, L0 = 25 m.
 
-    Args:
-        D: pupil diameter (m).
-        r0: Fried parameter (m).
-        L0: outer scale (m).
+    Parameters
+    ----------
+    D : pupil diameter (m).
+    r0 : Fried parameter (m).
+    L0 : outer scale (m).
     """
     D = _require_positive("D", D)
     r0 = _require_positive("r0", r0)
@@ -182,16 +190,8 @@ def piston_removed_variance(D: float, r0: float, L0: float) -> float:
 
 
 def fft_size(n: int) -> int:
-    """Smallest integer >= n whose only prime factors are 2, 3 and 5."""
-    m = max(int(n), 1)
-    while True:
-        rest = m
-        for p in (2, 3, 5):
-            while rest % p == 0:
-                rest //= p
-        if rest == 1:
-            return m
-        m += 1
+    """Smallest integer >= n whose only prime factors are 2, 3 and 5 (``scipy.fft.next_fast_len(n, real=True)``)."""
+    return next_fast_len(max(int(n), 1), real=True)
 
 
 def _screen_spectrum(ny: int, nx: int, dx: float, r0: float, L0: float):
@@ -205,9 +205,10 @@ def _screen_spectrum(ny: int, nx: int, dx: float, r0: float, L0: float):
     :math:`m, n \in \{-1, 0, 1\}`, (m, n) != (0, 0), variance
     :math:`W(f)\,\Delta f_x \Delta f_y / 9^p`.
 
-    Returns:
-        var_main [ny, nx] (float64, CPU), and for the 8 * 3 = 24 subharmonics
-        fx_sub [24], fy_sub [24], var_sub [24] (float64, CPU).
+    Returns
+    -------
+    var_main [ny, nx] (float64, CPU), and for the 8 * 3 = 24 subharmonics
+    fx_sub [24], fy_sub [24], var_sub [24] (float64, CPU).
     """
     dfx, dfy = 1.0 / (nx * dx), 1.0 / (ny * dx)
     fx = torch.fft.fftfreq(nx, d=dx, dtype=torch.float64)
@@ -247,8 +248,9 @@ def _von_karman_rect_screens(count: int, ny: int, nx: int, dx: float, r0: float,
     elements; the result depends only on (count, ny, nx, dx, r0, L0) and the
     generator state.
 
-    Returns:
-        screens [count, ny, nx], float64, CPU.
+    Returns
+    -------
+    screens [count, ny, nx], float64, CPU.
     """
     var_main, fx_sub, fy_sub, var_sub = _screen_spectrum(ny, nx, dx, r0, L0)
     # Real amplitudes scale the real and imaginary noise separately: a
@@ -293,19 +295,21 @@ def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: 
     (same arguments and seed -> identical screens on every device), then
     moved to ``device`` / ``dtype``.
 
-    Args:
-        n: pixels per side.
-        pixel_scale: pixel size (m).
-        r0: Fried parameter (m).
-        L0: outer scale (m).
-        count: number of screens.
-        seed: random seed.
-        device, dtype: of the returned tensor.
-        oversample: generation grid side / n (>= 1); 2 keeps the periodic
-            image of the crop one crop-width away.
+    Parameters
+    ----------
+    n : pixels per side.
+    pixel_scale : pixel size (m).
+    r0 : Fried parameter (m).
+    L0 : outer scale (m).
+    count : number of screens.
+    seed : random seed.
+    device, dtype : of the returned tensor.
+    oversample : generation grid side / n (>= 1); 2 keeps the periodic
+        image of the crop one crop-width away.
 
-    Returns:
-        [count, n, n] tensor.
+    Returns
+    -------
+    [count, n, n] tensor.
     """
     n = _require_int("n", n, 1)
     count = _require_int("count", count, 1)
@@ -368,8 +372,9 @@ def _extrusion_operators(size: int, pixel_scale: float, L0: float):
     (number of stencil lines)^2 / 2 x M Bessel functions are evaluated.
     B scales as r0^{-5/6}.
 
-    Returns:
-        stencil [s, 2] (int64 numpy), A [M, s] and B [M, M] (float64, CPU).
+    Returns
+    -------
+    stencil [s, 2] (int64 numpy), A [M, s] and B [M, M] (float64, CPU).
     """
     stencil = _extrusion_stencil(size)
     points = np.concatenate([np.stack([np.zeros(size, dtype=np.int64), np.arange(size)], axis=1), stencil])
@@ -429,16 +434,18 @@ def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float
     matrices, or the FFT generator of the initial screens on its
     ``fft_size(2 M)`` grid), and a frame's temporaries.
 
-    Args:
-        n_pix: pupil pixels per side.
-        n_layers: number of layers.
-        dtype: of the layers.
-        oversample: as for :class:`FrozenFlowAtmosphere`.
-        transients: include the host and passing bytes (False: only the
-            tensors kept on the device).
+    Parameters
+    ----------
+    n_pix : pupil pixels per side.
+    n_layers : number of layers.
+    dtype : of the layers.
+    oversample : as for :class:`FrozenFlowAtmosphere`.
+    transients : include the host and passing bytes (False: only the
+        tensors kept on the device).
 
-    Returns:
-        Estimated bytes, int.
+    Returns
+    -------
+    Estimated bytes, int.
     """
     size = _layer_size(_require_int("n_pix", n_pix, 1), oversample)
     n_layers = _require_int("n_layers", n_layers, 1)
@@ -490,10 +497,11 @@ class _StreamedLayer:
     def extrude(self, axis: int, a: torch.Tensor, b: torch.Tensor, stencil: torch.Tensor) -> None:
         r"""Add X = A Z + B b as the new front row (axis 0) or column (axis 1), dropping the back one.
 
-        Args:
-            axis: 0 for a row, 1 for a column.
-            a: A [M, s]; b: B [M, M] (lower triangular).
-            stencil: flat offsets [s] of Z from logical pixel (0, 0) for this axis and sign.
+        Parameters
+        ----------
+        axis : 0 for a row, 1 for a column.
+        a : A [M, s]; b: B [M, M] (lower triangular).
+        stencil : flat offsets [s] of Z from logical pixel (0, 0) for this axis and sign.
         """
         if self.used == _NOISE_BLOCK:
             # Drawn on the CPU in float64, so that every device extrudes the same lines (to rounding);
@@ -622,19 +630,20 @@ class FrozenFlowAtmosphere:
           :class:`_StreamedLayer`), A and B, and float64 build transients
           on the CPU.
 
-    Args:
-        n_pix: pupil pixels per side.
-        pixel_scale: pixel size (m).
-        r0: initial Fried parameter (m) at 1.654 um.
-        L0: outer scale (m).
-        speeds: wind speed per layer (m/s, >= 0).
-        directions_deg: wind direction per layer (degrees).
-        fractions: Cn2 fraction per layer (>= 0, summing to 1 within 1e-6).
-        dt: frame period (s).
-        seed: random seed of the layers.
-        device, dtype: of the layers and of the frames (real floating dtype).
-        schedule: None or the dict described above.
-        oversample: stored layer side / n_pix (>= 1).
+    Parameters
+    ----------
+    n_pix : pupil pixels per side.
+    pixel_scale : pixel size (m).
+    r0 : initial Fried parameter (m) at 1.654 um.
+    L0 : outer scale (m).
+    speeds : wind speed per layer (m/s, >= 0).
+    directions_deg : wind direction per layer (degrees).
+    fractions : Cn2 fraction per layer (>= 0, summing to 1 within 1e-6).
+    dt : frame period (s).
+    seed : random seed of the layers.
+    device, dtype : of the layers and of the frames (real floating dtype).
+    schedule : None or the dict described above.
+    oversample : stored layer side / n_pix (>= 1).
     """
 
     _SCHEDULE_KEYS = ("at_step", "r0", "wind_scale", "ramp_steps")
@@ -780,8 +789,9 @@ class FrozenFlowAtmosphere:
         where :math:`\mathbf o_l(k) = -\mathbf p_l(k)` (pixels) is the window
         origin on layer l; lines are extruded first where the window needs them.
 
-        Returns:
-            phi_k [n_pix, n_pix] (rad) on ``device`` in ``dtype``.
+        Returns
+        -------
+        phi_k [n_pix, n_pix] (rad) on ``device`` in ``dtype``.
         """
         k, n = self._k, self.n_pix
         origins = self._window_origins()

@@ -78,10 +78,13 @@ class SlopeStatistics:
     Work per frame: O((p + q) (L + 1)) (one gather of the L + 1 ring rows and one [L+1, p+q] x [p+q, 2] product),
     on the device of the slopes and with no host synchronisation; :meth:`moments` synchronises.
 
-    Args:
-        n_slopes: p. first, second: [q] slope indices of the difference channel (:func:`neighbour_differences`).
-        max_lag: L >= 0 (frames). forgetting: lambda in (0, 1] (1: no forgetting).
-        device, dtype: of the slopes fed to :meth:`update` and of the running sums.
+    Parameters
+    ----------
+    n_slopes : p.
+    first, second : [q] slope indices of the difference channel (:func:`neighbour_differences`).
+    max_lag : L >= 0 (frames).
+    forgetting : lambda in (0, 1] (1: no forgetting).
+    device, dtype : of the slopes fed to :meth:`update` and of the running sums.
     """
 
     def __init__(self, n_slopes: int, first, second, max_lag: int, forgetting: float, device="cpu",
@@ -187,18 +190,22 @@ class TurbulenceEstimator:
        about twice the sampling error (the slowly renewed pupil-scale modes), kept as a check of the low orders
        (tip-tilt vibrations raise it and leave the differences alone).
 
-    Args:
-        geometry: the system geometry. fried: its Fried model D (the slopes' device and dtype are its own).
-        L0: outer scale (m). speeds (m/s, >= 0), directions_deg, fractions (>= 0, sum 1): the configured layers.
-        dt: frame period (s).
-        window: forgetting time in frames, lambda = 1 - 1 / window (math.inf: no forgetting).
-        lags: L, the largest lag kept (frames, >= 3). None: the round(0.55 tau_c) of the configured profile,
-            tau_c = d / (v_bar dt) the frames the wind takes to cross a subaperture d,
-            v_bar = (sum_l f_l v_l^(5/3))^(3/5).
-        wind_range: (low, high) of the wind scale solution, 0 < low < 1 < high.
+    Parameters
+    ----------
+    geometry : the system geometry.
+    fried : its Fried model D (the slopes' device and dtype are its own).
+    L0 : outer scale (m).
+    speeds, directions_deg, fractions : the configured layers (m/s >= 0, deg, >= 0 summing to 1).
+    dt : frame period (s).
+    window : forgetting time in frames, lambda = 1 - 1 / window (math.inf: no forgetting).
+    lags : L, the largest lag kept (frames, >= 3). None: the round(0.55 tau_c) of the configured profile,
+        tau_c = d / (v_bar dt) the frames the wind takes to cross a subaperture d,
+        v_bar = (sum_l f_l v_l^(5/3))^(3/5).
+    wind_range : (low, high) of the wind scale solution, 0 < low < 1 < high.
 
-    Raises:
-        ValueError naming the argument, for an invalid argument.
+    Raises
+    ------
+    ValueError naming the argument, for an invalid argument.
 
     .. note::
         The estimates assume frozen flow of the configured layers up to one common speed scale: a layer profile
@@ -265,8 +272,9 @@ class TurbulenceEstimator:
     def estimate(self) -> dict:
         """The estimates from the frames since the last reset (needs more than ``lags`` frames; host sync).
 
-        Returns:
-            dict(r0 (m), noise_variance (rad^2 per slope), wind_scale, r0_trace (m), frames (int)).
+        Returns
+        -------
+        dict(r0 (m), noise_variance (rad^2 per slope), wind_scale, r0_trace (m), frames (int)).
         """
         c = self.statistics.moments()
         a, b = self.wind_lags
