@@ -13,13 +13,15 @@ from __future__ import annotations
 
 import functools
 import math
-from numbers import Integral, Real
+from numbers import Real
 
 import numpy as np
 import scipy.integrate
 import scipy.special
 import torch
 from scipy.fft import next_fast_len
+
+from .arguments import integer, positive
 
 __all__ = [
     "von_karman_psd",
@@ -52,18 +54,6 @@ _NOISE_BLOCK = 32
 # Screen elements per FFT batch; bounds the peak memory of the generator
 # (2^22 complex128 elements = 64 MiB per temporary).
 _BATCH_ELEMENTS = 2**22
-
-
-def _require_positive(name: str, value) -> float:
-    if not isinstance(value, Real) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
-def _require_int(name: str, value, minimum: int) -> int:
-    if not isinstance(value, Integral) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def von_karman_psd(f, r0: float, L0: float):
@@ -171,9 +161,9 @@ def piston_removed_variance(D: float, r0: float, L0: float) -> float:
     r0 : Fried parameter (m).
     L0 : outer scale (m).
     """
-    D = _require_positive("D", D)
-    r0 = _require_positive("r0", r0)
-    L0 = _require_positive("L0", L0)
+    D = positive("D", D)
+    r0 = positive("r0", r0)
+    L0 = positive("L0", L0)
 
     def piston(f: float) -> float:
         u = math.pi * D * f
@@ -311,13 +301,13 @@ def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: 
     -------
     [count, n, n] tensor.
     """
-    n = _require_int("n", n, 1)
-    count = _require_int("count", count, 1)
-    seed = _require_int("seed", seed, 0)
-    pixel_scale = _require_positive("pixel_scale", pixel_scale)
-    r0 = _require_positive("r0", r0)
-    L0 = _require_positive("L0", L0)
-    if _require_positive("oversample", oversample) < 1:
+    n = integer("n", n, 1)
+    count = integer("count", count, 1)
+    seed = integer("seed", seed, 0)
+    pixel_scale = positive("pixel_scale", pixel_scale)
+    r0 = positive("r0", r0)
+    L0 = positive("L0", L0)
+    if positive("oversample", oversample) < 1:
         raise ValueError(f"oversample must be >= 1, got {oversample!r}")
     size = fft_size(math.ceil(oversample * n))
     generator = torch.Generator().manual_seed(seed)
@@ -327,7 +317,7 @@ def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: 
 
 def _layer_size(n_pix: int, oversample) -> int:
     """Side M of a stored layer: oversample * n_pix, and room for the window plus its bilinear neighbour."""
-    if _require_positive("oversample", oversample) < 1:
+    if positive("oversample", oversample) < 1:
         raise ValueError(f"oversample must be >= 1, got {oversample!r}")
     return max(math.ceil(oversample * n_pix), n_pix + 2)
 
@@ -447,8 +437,8 @@ def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float
     -------
     Estimated bytes, int.
     """
-    size = _layer_size(_require_int("n_pix", n_pix, 1), oversample)
-    n_layers = _require_int("n_layers", n_layers, 1)
+    size = _layer_size(integer("n_pix", n_pix, 1), oversample)
+    n_layers = integer("n_layers", n_layers, 1)
     e = torch.empty(0, dtype=dtype).element_size()
     s = len(_extrusion_stencil(size))
     kept = n_layers * (4 * size + _NOISE_BLOCK) * size * e + (size * s + size * size) * e + 4 * 8 * s
@@ -651,12 +641,12 @@ class FrozenFlowAtmosphere:
     def __init__(self, n_pix: int, pixel_scale: float, r0: float, L0: float, speeds, directions_deg,
                  fractions, dt: float, seed: int, device="cpu", dtype: torch.dtype = torch.float64,
                  schedule: dict | None = None, oversample: float = _OVERSAMPLE):
-        self.n_pix = _require_int("n_pix", n_pix, 1)
-        self.pixel_scale = _require_positive("pixel_scale", pixel_scale)
-        self._r0 = _require_positive("r0", r0)
-        self.L0 = _require_positive("L0", L0)
-        self.dt = _require_positive("dt", dt)
-        self.seed = _require_int("seed", seed, 0)
+        self.n_pix = integer("n_pix", n_pix, 1)
+        self.pixel_scale = positive("pixel_scale", pixel_scale)
+        self._r0 = positive("r0", r0)
+        self.L0 = positive("L0", L0)
+        self.dt = positive("dt", dt)
+        self.seed = integer("seed", seed, 0)
         self.size = _layer_size(self.n_pix, oversample)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a real floating torch dtype, got {dtype!r}")
@@ -725,10 +715,10 @@ class FrozenFlowAtmosphere:
         if wind is not None and (not isinstance(wind, Real) or not math.isfinite(wind) or wind < 0):
             raise ValueError(f"schedule['wind_scale'] must be >= 0 or None, got {wind!r}")
         return {
-            "at_step": _require_int("schedule['at_step']", schedule["at_step"], 0),
-            "r0": self._r0 if r0_new is None else _require_positive("schedule['r0']", r0_new),
+            "at_step": integer("schedule['at_step']", schedule["at_step"], 0),
+            "r0": self._r0 if r0_new is None else positive("schedule['r0']", r0_new),
             "wind_scale": 1.0 if wind is None else float(wind),
-            "ramp_steps": _require_int("schedule['ramp_steps']", schedule.get("ramp_steps", 0), 0),
+            "ramp_steps": integer("schedule['ramp_steps']", schedule.get("ramp_steps", 0), 0),
         }
 
     def _ramp(self, k: int) -> float:
@@ -756,7 +746,7 @@ class FrozenFlowAtmosphere:
 
     def params(self, k: int) -> dict:
         """Turbulence parameters at frame k: ``dict(r0=r0(k), wind_scale=s(k))``."""
-        k = _require_int("k", k, 0)
+        k = integer("k", k, 0)
         return {"r0": self._r0_at(k), "wind_scale": self._wind_scale(k)}
 
     def reset(self) -> None:

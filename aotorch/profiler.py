@@ -24,13 +24,14 @@ pupil, which the wind renews only slowly, make up about half of it; the differen
 from __future__ import annotations
 
 import math
-from numbers import Integral, Real
+from numbers import Real
 
 import numpy as np
 import scipy.optimize
 import scipy.sparse
 import torch
 
+from .arguments import integer, positive
 from .atmosphere import von_karman_covariance
 from .geometry import Geometry
 from .wfs import FriedModel
@@ -89,8 +90,8 @@ class SlopeStatistics:
 
     def __init__(self, n_slopes: int, first, second, max_lag: int, forgetting: float, device="cpu",
                  dtype: torch.dtype = torch.float64):
-        self.n_slopes = _integer("n_slopes", n_slopes, 1)
-        self.max_lag = _integer("max_lag", max_lag, 0)
+        self.n_slopes = integer("n_slopes", n_slopes, 1)
+        self.max_lag = integer("max_lag", max_lag, 0)
         if not isinstance(forgetting, Real) or isinstance(forgetting, bool) or not 0.0 < forgetting <= 1.0:
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -222,8 +223,8 @@ class TurbulenceEstimator:
         if not isinstance(fried, FriedModel) or fried.shape != (geometry.n_slopes, geometry.n_actuators):
             shape = (geometry.n_slopes, geometry.n_actuators)
             raise ValueError(f"fried must be the FriedModel of geometry (shape {shape}), got {fried!r}")
-        self.L0 = _positive("L0", L0)
-        self.dt = _positive("dt", dt)
+        self.L0 = positive("L0", L0)
+        self.dt = positive("dt", dt)
         self.speeds, self.directions_deg, self.fractions = _layers(speeds, directions_deg, fractions)
         if not isinstance(window, Real) or isinstance(window, bool) or math.isnan(window) or window < 1:
             raise ValueError(f"window must be a number of frames >= 1 (math.inf: no forgetting), got {window!r}")
@@ -234,7 +235,7 @@ class TurbulenceEstimator:
             if v_bar == 0:
                 raise ValueError("lags: a static profile (all speeds 0) has no crossing time; give lags")
             lags = max(3, round(0.55 * geometry.pitch / (v_bar * self.dt)))
-        self.lags = _integer("lags", lags, 3)
+        self.lags = integer("lags", lags, 3)
         self.wind_lags = (max(1, round(self.lags / 3)), self.lags)
         self.window = float(window)
         first, second = neighbour_differences(geometry)
@@ -351,18 +352,6 @@ def _separation_terms(g: scipy.sparse.spmatrix, geometry: Geometry) -> tuple[np.
     return unique[:, ::-1] * geometry.pitch, weights
 
 
-def _positive(name: str, value) -> float:
-    if not isinstance(value, Real) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
-def _integer(name: str, value, minimum: int) -> int:
-    if not isinstance(value, Integral) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _layers(speeds, directions_deg, fractions) -> tuple[tuple, tuple, tuple]:
     """The configured layer profile, checked: equal lengths, speeds >= 0, finite directions, fractions sum 1."""
     try:
@@ -455,7 +444,7 @@ class EstimatedProfiler:
     def __init__(self, plant, prior, window: float, interval: int, warmup: int, tolerance: float,
                  lags: int | None = None):
         self.plant, self.prior = plant, prior
-        self.interval, self.warmup = _integer("interval", interval, 1), _integer("warmup", warmup, 1)
+        self.interval, self.warmup = integer("interval", interval, 1), integer("warmup", warmup, 1)
         if not isinstance(tolerance, Real) or not 0 <= tolerance < math.inf:
             raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
         self.tolerance = float(tolerance)

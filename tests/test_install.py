@@ -3,6 +3,7 @@ runs from any directory (issue: 'Primary config directory not found' after ``pip
 from __future__ import annotations
 
 import glob
+import shutil
 import subprocess
 import sys
 import venv
@@ -12,9 +13,11 @@ from conftest import REPO
 
 
 def test_the_wheel_ships_the_configs_and_runs_from_another_directory(tmp_path):
-    wheels = tmp_path / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "-q",
-                    "-w", str(wheels)], check=True, capture_output=True, timeout=300)
+    source, wheels = tmp_path / "source", tmp_path / "wheels"
+    # a copy of the checkout (links followed, as git checks them out): the build leaves its build/ there
+    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".git", "runs", "build", "*.egg-info", "__pycache__"))
+    subprocess.run([sys.executable, "-m", "pip", "wheel", str(source), "--no-deps", "-q", "-w", str(wheels)],
+                   check=True, capture_output=True, timeout=300)
     (wheel,) = glob.glob(str(wheels / "aotorch-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     for path in (REPO / "conf").rglob("*.yaml"):
