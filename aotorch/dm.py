@@ -55,8 +55,11 @@ class DeformableMirror:
         equal phi there (N u)(x_a) = phi_a, and the Gaussian influence functions interpolate in between.
         M_a is symmetric positive definite (condition number about 15 for c = 0.3), so F is well conditioned.
         """
-        m = self.influence_at_actuators()
-        return torch.cholesky_inverse(torch.linalg.cholesky(m))
+        from .linalg import flush_tiny
+
+        # in float64 with the subnormal far couplings set to 0 (40 m: 2.7 s instead of 40 s in float32)
+        m = flush_tiny(self.influence_at_actuators().to(torch.float64))
+        return flush_tiny(torch.cholesky_inverse(torch.linalg.cholesky(m))).to(self.dtype)
 
     def minimum_variance_fit(self, L0: float, chunk: int = 8192) -> torch.Tensor:
         """F = (N_P^T N_P)^{-1} N_P^T Sigma_pa Sigma_aa^{-1} [n_act, n_act]: the commands minimising

@@ -629,6 +629,19 @@ def solve_filter_dare(
     )
 
 
+def flush_tiny(t: torch.Tensor, rel: float = 1e-30) -> torch.Tensor:
+    """t with the entries |t_ij| < rel * max |t| set to 0 (same shape and dtype).
+
+    Gaussian influence functions and Kalman gains decay like c^(r^2) with the distance r, so far entries of
+    40 m matrices are subnormal numbers (below 2.2e-308 in float64, 1.2e-38 in float32) for which x86 CPUs take
+    a slow path, 10-40x slower per operation. At rel = 1e-30 the change is far below the rounding of any
+    product (float64 eps 2.2e-16).
+    """
+    if t.numel() == 0:
+        return t
+    return torch.where(t.abs() < rel * t.abs().max(), torch.zeros((), dtype=t.dtype, device=t.device), t)
+
+
 def kalman_gain(Sigma: torch.Tensor, C: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """Kalman gain of a prediction error covariance.
 

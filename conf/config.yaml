@@ -20,6 +20,9 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+    config:
+      override_dirname:     # job folders are named by what changes the physics, not by bookkeeping paths
+        exclude_keys: [sim.cache_dir, sim.progress, sim.threads, sim.log_interval, sim.image_interval]
   job_logging:              # aotorch's own log lines (build steps, timings) go to <run dir>/__main__.log only
     loggers:
       aotorch:

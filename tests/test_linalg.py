@@ -483,3 +483,22 @@ def test_kalman_gain():
 def test_kalman_gain_singular_innovation_raises():
     with pytest.raises(RiccatiError, match="innovation covariance"):
         kalman_gain(torch.zeros(3, 3), torch.ones(2, 3), torch.zeros(2, 2))
+
+
+def test_flush_tiny_zeroes_only_negligible_entries():
+    from aotorch.linalg import flush_tiny
+
+    t = torch.tensor([1.0, -1e-31, 1e-20, 5e-324, -2.0], dtype=torch.float64)
+    assert flush_tiny(t).tolist() == [1.0, 0.0, 1e-20, 0.0, -2.0]
+
+
+def test_dm_fit_has_no_subnormal_entries_and_inverts_the_influence():
+    from aotorch.dm import DeformableMirror
+    from aotorch.geometry import build_geometry
+
+    dm = DeformableMirror(build_geometry(16.0, 32), 0.3)
+    F = dm.fit_matrix()
+    tiny = torch.finfo(F.dtype).tiny
+    assert int(((F != 0) & (F.abs() < tiny)).sum()) == 0
+    M = dm.influence_at_actuators().double()
+    assert torch.allclose(F.double() @ M, torch.eye(M.shape[0], dtype=torch.float64), atol=1e-10)

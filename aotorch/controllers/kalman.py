@@ -9,7 +9,7 @@ from typing import Optional
 import torch
 
 from ..cache import announced, fingerprint
-from ..linalg import RiccatiError, kalman_gain, solve_filter_dare
+from ..linalg import RiccatiError, flush_tiny, kalman_gain, solve_filter_dare
 from ..schema import bounded, one_of
 from .base import Controller, KalmanTypeConfig, PseudoOpenLoop
 
@@ -76,6 +76,7 @@ class KalmanFilter(Controller):
         super().__init__(plant, cfg)
         self.model = model
         self.D = plant.fried.dense()
+        plant.fit_matrix                       # built (or read from the cache) now, not in the first step
         self.noise_variance = plant.noise_variance
         self.retunes, self.retune_s, self.retune_latency_frames = 0, 0.0, None
         self._apply(self._gain())
@@ -121,10 +122,11 @@ class KalmanFilter(Controller):
         P, solve_s, iterations, hit = self._solve()
         dev, dt = self.plant.device, self.plant.dtype
         a = self.model.a
-        H = augmented_gain(P, a, self.D.to("cpu", torch.float64), self.r_var)
+        H = augmented_gain(flush_tiny(P), a, self.D.to("cpu", torch.float64), self.r_var)
         n = self.n_act
         # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
-        return {"a": a, "P": P.to(dev, dt), "A1H": torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt),
+        A1H = flush_tiny(torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt))     # no subnormals in the step
+        return {"a": a, "P": P.to(dev, dt), "A1H": A1H,
                 "riccati_s": solve_s, "iterations": iterations, "hit": hit}
 
     def _apply(self, gain: dict) -> None:
@@ -149,7 +151,7 @@ class KalmanFilter(Controller):
             self.pending = None
         n = self.n_act
         y_pol = self.pol(y)
-        innovation = y_pol - self.D @ self.x[n:]
+        innovation = y_pol - self.plant.fried.apply(self.x[n:])       # sparse D (40 m: 1 vs 13 ms dense)
         self.innovation_rms = innovation.square().mean().sqrt()
         x_pred = torch.cat([self.a * self.x[:n], self.x[:n]]) + self.A1H @ innovation
         self.x = x_pred
