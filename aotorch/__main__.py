@@ -24,6 +24,17 @@ def fail(message: str, status: int = 2) -> None:
     sys.exit(status)
 
 
+def launcher_threads(launcher: DictConfig) -> int:
+    """Threads of one job when ``sim.threads`` is null: a submitit job's ``cpus_per_task``; else the cores shared by
+    the jobs a joblib launcher runs at once (``n_jobs``, negative counted as joblib does: -1 all cores, -2 all but
+    one), or all of them (one job at a time)."""
+    cpus = launcher.get("cpus_per_task")
+    if cpus:
+        return int(cpus)
+    n_jobs = int(launcher.get("n_jobs", 1) or 1)
+    return default_threads(n_jobs if n_jobs > 0 else max(1, default_threads() + 1 + n_jobs))
+
+
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     hydra_cfg = HydraConfig.get()
@@ -31,7 +42,7 @@ def main(cfg: DictConfig) -> float:
     try:
         run = parse_config(cfg)
         if run.sim.threads is None:       # a parallel launcher's jobs share the cores
-            set_threads(default_threads(int(hydra_cfg.launcher.get("n_jobs", 1) or 1)))
+            set_threads(launcher_threads(hydra_cfg.launcher))
         summary = run_experiment(run, run_dir)
     except (ConfigError, RiccatiError, DivergenceError) as err:
         fail(str(err))

@@ -10,6 +10,7 @@ cross-group constraint. Every error a user can make is a :class:`ConfigError` wh
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
 from dataclasses import dataclass, field
 from typing import Any, List, Mapping, Optional
@@ -158,6 +159,11 @@ class SimConfig:
     dtype: str = one_of("float64", ("float32", "float64"), doc="floating-point precision")
     log_interval: int = bounded(100, 1, 10**6, doc="frames between host syncs / TensorBoard writes")
     image_interval: int = bounded(500, 0, 10**9, doc="frames between residual-phase images (0: none)")
+    image_scale: float = bounded(1.5, 0, 1000, lo_open=True, doc="colour scale of the residual-phase images: "
+                                                               "+-image_scale rad (one scale for every run)")
+    draw_geometry: bool = described(False, doc="draw the pupil, actuators and, with controller=letkf, the domains "
+                                               "into <run dir>/geometry.png and .svg (needs matplotlib: "
+                                               ".[plots])")
     progress: bool = described(True, doc="progress bar")
     divergence_windows: int = bounded(3, 0, 10**6, doc="stop when the residual exceeds the open-loop turbulence in "
                                                         "this many consecutive log windows (0: only on blow-up)")
@@ -173,6 +179,8 @@ class SimConfig:
             out.append(("sim.burn_in", f"must be smaller than sim.steps ({self.steps}), got {self.burn_in}"))
         if self.device == "cuda" and not torch.cuda.is_available():
             out.append(("sim.device", "cuda was requested but no CUDA device is available; allowed here: cpu, auto"))
+        if self.draw_geometry and importlib.util.find_spec("matplotlib") is None:
+            out.append(("sim.draw_geometry", "needs matplotlib: pip install 'aotorch[plots]'"))
         return out
 
     @property

@@ -7,14 +7,18 @@ from typing import Mapping
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
+from .render import phase_picture
+
 
 class RunLogger:
     """Scalars per frame (coherent energy, running mean after burn-in, residual variance), step time,
-    controller scalars, residual-phase images and, at close, the run's hparams and final metrics."""
+    controller scalars, residual-phase pictures (colour scale +-``image_scale`` rad) and, at close, the run's hparams
+    and final metrics."""
 
-    def __init__(self, run_dir: str, burn_in: int):
+    def __init__(self, run_dir: str, burn_in: int, image_scale: float = 1.5):
         self.writer = SummaryWriter(log_dir=run_dir)
         self.burn_in = burn_in
+        self.image_scale = image_scale
         self._sum, self._count = 0.0, 0
 
     def frames(self, k0: int, sigma2: torch.Tensor, ms_per_step: float, extra: Mapping[str, torch.Tensor]) -> None:
@@ -48,11 +52,15 @@ class RunLogger:
         """RMS error (rad, piston removed) of the law's prediction of phi_k at the actuators."""
         self.writer.add_scalar("controller/error_rms", float(error_rms), k)
 
-    def image(self, k: int, residual: torch.Tensor, pupil: torch.Tensor) -> None:
-        """Residual phase over the pupil, piston removed, scaled to [0, 1] (0.5 = zero phase)."""
-        r = torch.where(pupil, residual - residual[pupil].mean(), torch.zeros_like(residual))
-        scale = 2 * r.abs().max().clamp(min=1e-12)
-        self.writer.add_image("residual_phase", (r / scale + 0.5).float().cpu(), k, dataformats="HW")
+    def image(self, k: int, residual: torch.Tensor, pupil: torch.Tensor, sigma2: torch.Tensor) -> None:
+        """Residual phase [n_pix, n_pix] over the pupil [n_pix, n_pix] bool, piston removed, on the fixed colour scale
+        +-image_scale rad (the same in every run that shares it), with a colour bar and the frame's sigma^2 = ``sigma2``
+        (rad^2) and E = exp(-sigma^2) in the title."""
+        r = (residual - residual[pupil].mean()).double().cpu().numpy()
+        s2 = float(sigma2)
+        title = f"frame {k}: sigma^2 {s2:.3f} rad^2, E {math.exp(-s2):.3f}"
+        picture = phase_picture(r, pupil.cpu().numpy(), self.image_scale, title)
+        self.writer.add_image("residual_phase", picture, k, dataformats="HWC")
 
     def close(self, hparams: Mapping, metrics: Mapping[str, float]) -> None:
         self.writer.add_hparams(dict(hparams), {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")

@@ -145,7 +145,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
             if logger is not None and (k + 2) % log_interval == 0:
                 pending = controller.prediction()
             if image_interval and logger is not None and k % image_interval == 0:
-                logger.image(k, residual, plant.pupil)
+                logger.image(k, residual, plant.pupil, sigma2[k])
             if (k + 1) % log_interval == 0 or k == steps - 1:
                 _sync(device)
                 now = time.perf_counter()

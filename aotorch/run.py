@@ -20,7 +20,7 @@ from .config import RunConfig, parse_config, plain
 from .controllers import CONTROLLERS, build_controller
 from .controllers.base import Controller
 from .dm import DeformableMirror
-from .geometry import build_geometry
+from .geometry import Geometry, build_geometry, decompose
 from .logger import RunLogger
 from .loop import run_loop
 from .memory import check_memory
@@ -118,14 +118,33 @@ def build_run(run: RunConfig) -> Built:
     return Built(system, model, build_controller(system.plant, run.controller, model=model, seed=run.sim.seed))
 
 
+def draw_geometry(run: RunConfig, geometry: Geometry, run_dir: str) -> list[str]:
+    """Figure 1 of the run: <run_dir>/geometry.png and .svg (:func:`aotorch.figures.geometry_figure`), with
+    controller=letkf its partitions as the law builds them (``controller.partitions``: the shifted one too).
+    Returns the paths."""
+    from .figures import geometry_figure, save
+
+    c, t = run.controller, run.telescope
+    title = (f"{t.name}: {t.n_subaps} x {t.n_subaps} subapertures ({geometry.n_valid_subaps} valid), "
+             f"{geometry.n_actuators} actuators")
+    decompositions = []
+    if c.name == "letkf":
+        decompositions = [decompose(geometry, c.domains_per_side, c.margin, c.min_actuators, shifted=bool(j))
+                          for j in range(c.partitions)]
+        title += f"; LETKF {c.domains_per_side} x {c.domains_per_side} blocks, {c.partitions} partition(s)"
+    os.makedirs(run_dir, exist_ok=True)
+    return save(geometry_figure(geometry, decompositions, c.margin if decompositions else 0, title),
+                os.path.join(run_dir, "geometry"))
+
+
 def setup_id(run: RunConfig) -> str:
     """Fingerprint of everything but the control law, its turbulence model and the bookkeeping (telescope,
     atmosphere with its change, WFS, DM, steps, burn-in, seed, dtype): the report pairs losses by it."""
     cfg = plain(run)
     for group in ("controller", "model"):
         cfg.pop(group)
-    for key in ("progress", "log_interval", "image_interval", "cache_dir", "device", "divergence_windows",
-                "max_memory_gb", "threads"):
+    for key in ("progress", "log_interval", "image_interval", "image_scale", "draw_geometry", "cache_dir", "device",
+                "divergence_windows", "max_memory_gb", "threads"):
         cfg["sim"].pop(key)
     return fingerprint(cfg)[:16]
 
@@ -163,15 +182,19 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str
     t0 = time.perf_counter()
     if sim.steps == 0:
         system = build_system(run)
+        if sim.draw_geometry:
+            draw_geometry(run, system.plant.geometry, run_dir)
         summary = _summary_head(run, system)
         write_json_atomic(os.path.join(run_dir, "summary.json"), summary)
         return summary
     system, _, controller = build_run(run)
+    if sim.draw_geometry:
+        draw_geometry(run, system.plant.geometry, run_dir)
     summary = _summary_head(run, system)
     summary["build_s"] = time.perf_counter() - t0
     log.info("built %s / %s in %.2f s", run.telescope.name, run.controller.name, summary["build_s"])
     profiler = build_profiler(run, system)
-    logger = RunLogger(run_dir, sim.burn_in)
+    logger = RunLogger(run_dir, sim.burn_in, sim.image_scale)
     try:
         result = run_loop(system, controller, sim.steps, seed=sim.seed, log_interval=sim.log_interval,
                           image_interval=sim.image_interval, logger=logger, progress=sim.progress,

@@ -20,6 +20,9 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+    config:
+      override_dirname:     # a path in a job's folder name would nest folders
+        exclude_keys: [sim.cache_dir]
   job_logging:              # aotorch's own log lines (build steps, timings) go to <run dir>/__main__.log only
     loggers:
       aotorch:

@@ -12,4 +12,4 @@ atmosphere:
 sim:
   steps: 4000
   burn_in: 1600
-  image_interval: 0
+  image_interval: 500      # residual-phase pictures, one at the change (frame 1500)

@@ -6,4 +6,4 @@ defaults:
 sim:
   steps: 5000
   burn_in: 500
-  image_interval: 0
+  image_interval: 1000     # residual-phase pictures: 5 per 5000-frame run

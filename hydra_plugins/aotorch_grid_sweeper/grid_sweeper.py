@@ -1,0 +1,62 @@
+"""``hydra/sweeper=aotorch_grid``: a sweep that is the union of several grids (Hydra's basic sweeper runs one).
+
+A figure compares laws whose fields differ: the KF has no ``controller.members``, so ``controller=kf,etkf
+controller.members=16,64`` cannot be one Cartesian product. Here the sweep is
+
+    jobs = union over g in grids of  product(params, grids[g], command line)
+
+where ``params`` holds the axes every law shares (noise, seeds) and each entry of ``grids`` the law's own; for a
+key set twice, the command line wins over a grid, a grid over ``params``. Identical jobs run once, in the order
+first met. Everything else (batches of ``max_batch_size``, multirun.yaml, the validation of each batch, the
+launcher: basic, joblib, submitit) is Hydra's basic sweeper::
+
+    hydra:
+      sweeper:
+        params: {noise: "low,mid,high", sim.seed: "0,1,2"}
+        grids:
+          - {controller: kf}
+          - {controller: etkf, controller.members: "16,32,64"}
+"""
+# no "from __future__ import annotations": Hydra executes plugin modules before they are in sys.modules, where
+# dataclasses would look the string annotations up
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional
+
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.config_store import ConfigStore
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import Override
+
+
+@dataclass
+class GridSweeperConf:
+    _target_: str = "hydra_plugins.aotorch_grid_sweeper.grid_sweeper.GridSweeper"
+    max_batch_size: Optional[int] = None
+    params: Optional[Dict[str, str]] = None
+    grids: Optional[List[Dict[str, Any]]] = None     # Any: OmegaConf does not turn 0.4 into '0.4' inside a list
+
+
+ConfigStore.instance().store(group="hydra/sweeper", name="aotorch_grid", node=GridSweeperConf, provider="aotorch")
+
+
+class GridSweeper(BasicSweeper):
+    """Hydra's basic sweeper over the union of ``grids``, each completed by the shared ``params``."""
+
+    def __init__(self, max_batch_size: Optional[int], params: Optional[Dict[str, str]] = None,
+                 grids: Optional[List[Dict[str, Any]]] = None) -> None:
+        super().__init__(max_batch_size, params)
+        self.grids = [{k: str(v) for k, v in g.items()} for g in grids or [{}]]
+
+    def _parse_config(self) -> List[str]:
+        return []          # the basic sweeper's sweep() then parses the command line alone; params join per grid
+
+    def split_arguments(self, overrides: List[Override], max_batch_size: Optional[int]) -> List[List[List[str]]]:
+        """The batches of jobs (each a list of 'key=value' overrides) of the union of the grids."""
+        parser = OverridesParser.create(config_loader=self.hydra_context.config_loader)
+        jobs: List[List[str]] = []
+        for grid in self.grids:
+            own = parser.parse_overrides([f"{k}={v}" for k, v in {**self.params, **grid}.items()])
+            for job in BasicSweeper.split_arguments(own + list(overrides), None)[0]:
+                if job not in jobs:
+                    jobs.append(job)
+        return list(self.split_overrides_to_chunks(jobs, max_batch_size))
