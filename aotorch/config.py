@@ -234,10 +234,10 @@ def field_help(law: str) -> str:
     """The presets of each config group, then the fields of every group (and of the law ``law``): type, range or
     choices, meaning; for ``--help``."""
     lines = ["== Config groups (group=option) =="]
-    for group in sorted(os.listdir(CONF_DIR)):
-        if os.path.isdir(os.path.join(CONF_DIR, group)):
-            options = sorted(f[:-5] for f in os.listdir(os.path.join(CONF_DIR, group)) if f.endswith(".yaml"))
-            lines.append(f"  {group}: {', '.join(options)}")
+    for folder, _, files in sorted(os.walk(CONF_DIR, followlinks=True)):
+        options = sorted(f[:-5] for f in files if f.endswith(".yaml"))
+        if folder != CONF_DIR and options:             # nested groups too (hydra/launcher: aotorch_slurm)
+            lines.append(f"  {os.path.relpath(folder, CONF_DIR)}: {', '.join(options)}")
     lines += ["", "== Fields (group.field=value; type, range, meaning) =="]
     groups = [(f.name, f.default_factory) for f in dataclasses.fields(RunConfig) if f.name != "controller"]
     groups.append(("controller", CONTROLLERS[law].schema if law in CONTROLLERS else None))

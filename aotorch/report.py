@@ -157,6 +157,8 @@ def write_report(out_dir: str, text: str, rows: list[dict], missing: list[str], 
         fh.write(text + "\n")
     write_csv(written[1], rows, missing, columns)
     figures = {"loss_vs_members": loss_figure(rows, reference), "energy_vs_frame": energy_figure(energy_traces(rows))}
+    for stale in glob.glob(os.path.join(out_dir, "events.out.tfevents.*")):     # a report run again replaces its own
+        os.remove(stale)
     writer = SummaryWriter(log_dir=out_dir)
     for name, fig in figures.items():
         if fig is not None:

@@ -154,3 +154,18 @@ def test_grid_sweeper_runs_a_job_of_overlapping_grids_once():
     batches = sweeper.split_arguments([], None)
     assert sorted(tuple(sorted(job)) for job in batches[0]) == [(f"controller={law}", f"sim.seed={s}")
                                                                 for law in ("etkf", "kf") for s in (0, 1)]
+
+
+def test_threads_per_job_follow_the_launcher():
+    from omegaconf import OmegaConf
+
+    from aotorch.__main__ import launcher_threads
+
+    cores = default_threads()
+    threads = lambda **launcher: launcher_threads(OmegaConf.create(launcher))     # noqa: E731
+    assert threads() == cores                                          # the basic launcher: one job at a time
+    assert threads(n_jobs=2) == max(1, cores // 2)
+    assert threads(n_jobs=-1) == 1                                     # joblib's default: a job per core
+    assert threads(n_jobs=-2) == max(1, cores // max(1, cores - 1))    # all cores but one run jobs
+    assert threads(cpus_per_task=3, n_jobs=8) == 3                     # submitit: the job's own CPUs
+    assert threads(cpus_per_task=None) == cores

@@ -129,3 +129,13 @@ def test_moving_mean_and_domain_boundaries():
     labels = np.array([[0, 1], [0, 1]])                  # two domains side by side: one vertical edge, 2 cells long
     segs = boundary_segments(labels, pitch=1.0, origin=0.0)
     assert sorted(map(tuple, segs.reshape(-1, 4).tolist())) == [(0.5, -0.5, 0.5, 0.5), (0.5, 0.5, 0.5, 1.5)]
+
+
+def test_plot_again_replaces_the_report(tmp_path):
+    pytest.importorskip("matplotlib")
+    from aotorch.report import main
+
+    _job(tmp_path, "0_kf", _row("kf", 0.8, model="ar1"))
+    _job(tmp_path, "1_etkf", _row("etkf", 0.4, model="ar1", members=16))
+    assert main([str(tmp_path), "--plot"]) == 0 and main([str(tmp_path), "--plot"]) == 0
+    assert len(list((tmp_path / "report").glob("events.out.tfevents.*"))) == 1     # TensorBoard shows it once
