@@ -199,3 +199,16 @@ def test_fig1_picture_of_both_partitions(figure_runs):
     assert png_size(out / "geometry.png") == (1280, 640)             # two 6.4 in panels at 100 dpi
     assert (out / "geometry.svg").exists()
     assert not list(out.glob("events.out.tfevents.*"))              # a picture, not a loop
+
+
+def test_draw_geometry_without_matplotlib_is_a_config_error(monkeypatch, tmp_path):
+    import importlib.util
+
+    from aotorch.config import compose, parse_config
+    from aotorch.schema import ConfigError
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "matplotlib" else
+                        find_spec(name, *a))
+    with pytest.raises(ConfigError, match=r"^sim.draw_geometry: needs matplotlib: pip install 'aotorch\[plots\]'$"):
+        parse_config(compose(["sim.steps=0", "sim.draw_geometry=true", f"sim.cache_dir={tmp_path}"]))
