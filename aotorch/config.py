@@ -10,6 +10,7 @@ cross-group constraint. Every error a user can make is a :class:`ConfigError` wh
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
 from dataclasses import dataclass, field
 from typing import Any, List, Mapping, Optional
@@ -160,6 +161,11 @@ class SimConfig:
     dtype: str = one_of("float64", ("float32", "float64"), doc="floating-point precision")
     log_interval: int = bounded(100, 1, 10**6, doc="frames between host syncs / TensorBoard writes")
     image_interval: int = bounded(500, 0, 10**9, doc="frames between residual-phase images (0: none)")
+    image_scale: float = bounded(1.5, 0, 1000, lo_open=True, doc="colour scale of the residual-phase images: "
+                                                               "+-image_scale rad (one scale for every run)")
+    draw_geometry: bool = described(False, doc="draw the pupil, actuators and, with controller=letkf, the domains "
+                                               "into <run dir>/geometry.png and .svg (needs matplotlib: "
+                                               ".[plots])")
     progress: bool = described(True, doc="progress bar")
     divergence_windows: int = bounded(3, 0, 10**6, doc="stop when the residual exceeds the open-loop turbulence in "
                                                         "this many consecutive log windows (0: only on blow-up)")
@@ -175,6 +181,8 @@ class SimConfig:
             out.append(("sim.burn_in", f"must be smaller than sim.steps ({self.steps}), got {self.burn_in}"))
         if self.device == "cuda" and not torch.cuda.is_available():
             out.append(("sim.device", "cuda was requested but no CUDA device is available; allowed here: cpu, auto"))
+        if self.draw_geometry and importlib.util.find_spec("matplotlib") is None:
+            out.append(("sim.draw_geometry", "needs matplotlib: pip install 'aotorch[plots]'"))
         return out
 
     @property
@@ -228,10 +236,10 @@ def field_help(law: str) -> str:
     """The presets of each config group, then the fields of every group (and of the law ``law``): type, range or
     choices, meaning; for ``--help``."""
     lines = ["== Config groups (group=option) =="]
-    for group in sorted(os.listdir(CONF_DIR)):
-        if os.path.isdir(os.path.join(CONF_DIR, group)):
-            options = sorted(f[:-5] for f in os.listdir(os.path.join(CONF_DIR, group)) if f.endswith(".yaml"))
-            lines.append(f"  {group}: {', '.join(options)}")
+    for folder, _, files in sorted(os.walk(CONF_DIR, followlinks=True)):
+        options = sorted(f[:-5] for f in files if f.endswith(".yaml"))
+        if folder != CONF_DIR and options:             # nested groups too (hydra/launcher: aotorch_slurm)
+            lines.append(f"  {os.path.relpath(folder, CONF_DIR)}: {', '.join(options)}")
     lines += ["", "== Fields (group.field=value; type, range, meaning) =="]
     groups = [(f.name, f.default_factory) for f in dataclasses.fields(RunConfig) if f.name != "controller"]
     groups.append(("controller", CONTROLLERS[law].schema if law in CONTROLLERS else None))
