@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import os
+import sys
 from dataclasses import dataclass, field
 from typing import Any, List, Mapping, Optional
 
@@ -27,6 +28,13 @@ from .schema import ConfigError, bounded, check_ranges, described, field_docs, o
 from .system import DM_FITS
 from .turbulence_model import DRIVING_NOISE, TurbulencePrior
 from .wfs import WFS_MODELS
+
+# aotorch's Hydra plugin (hydra/sweeper=aotorch_grid) is a portion of Hydra's ``hydra_plugins`` namespace package
+# that lives inside the package (aotorch/plugins/hydra_plugins/aotorch_grid_sweeper); Hydra finds its plugins by
+# scanning that namespace, so the folder holding it joins sys.path (last) before Hydra first looks.
+_PLUGINS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "plugins")
+if _PLUGINS not in sys.path:
+    sys.path.append(_PLUGINS)
 
 CONF_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
 

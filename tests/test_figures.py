@@ -32,7 +32,7 @@ def app_env() -> dict:
     env = dict(os.environ)
     env.pop("HYDRA_FULL_ERROR", None)
     env["OMP_NUM_THREADS"] = "1"
-    env["PYTHONPATH"] = str(REPO)        # the checkout's aotorch and hydra_plugins, whatever is installed
+    env["PYTHONPATH"] = str(REPO)        # the checkout's aotorch (with its Hydra plugin), whatever is installed
     return env
 
 

@@ -37,3 +37,9 @@ def test_the_wheel_ships_the_configs_and_runs_from_another_directory(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "coherent_energy=" in proc.stdout
     assert glob.glob(str(elsewhere / "runs" / "*" / "*" / "summary.json"))   # results under the launch directory
+    # the grid sweeper ships inside the package and Hydra finds it there (experiment=fig2 uses it)
+    proc = subprocess.run([python, "-m", "aotorch", "experiment=fig2_quick", "--cfg", "hydra", "-p",
+                           "hydra.sweeper._target_"], cwd=elsewhere, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "hydra_plugins.aotorch_grid_sweeper" in proc.stdout
+    assert "aotorch/plugins/hydra_plugins/aotorch_grid_sweeper/grid_sweeper.py" in names
