@@ -86,7 +86,7 @@ class ETKF(Controller):
         super().__init__(plant, cfg)
         self.model = model
         self.m = cfg.members
-        plant.fit_matrix                       # built (or read from the cache) now, not in the first step
+        _ = plant.fit_matrix                   # built (or read from the cache) now, not in the first step
         dev = plant.device
         self.set_noise_variance(plant.noise_variance)
         self.generator = torch.Generator(device=dev)
