@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+import textwrap
 
 import pytest
 from conftest import REPO
@@ -14,7 +15,7 @@ README = (REPO / "README.md").read_text()
 
 
 def _python_blocks() -> list[str]:
-    return re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    return [textwrap.dedent(b) for b in re.findall(r"```python\n(.*?)```", README, flags=re.S)]
 
 
 def _quick_commands() -> list[tuple[str, str | None]]:
