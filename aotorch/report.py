@@ -19,6 +19,7 @@ import csv
 import glob
 import json
 import os
+import sys
 
 import numpy as np
 
@@ -182,11 +183,12 @@ def main(argv=None) -> int:
         try:
             pyplot()
         except MissingMatplotlib as err:
-            print(f"aotorch.report: error: --plot: {err}")
+            print(f"aotorch.report: error: --plot: {err}", file=sys.stderr)
             return 2
     rows, missing = load(args.paths), missing_jobs(args.paths)
     if not rows:
-        print(f"aotorch.report: error: no summary.json under {', '.join(args.paths)}{missing_list(missing)}")
+        print(f"aotorch.report: error: no summary.json under {', '.join(args.paths)}{missing_list(missing)}",
+              file=sys.stderr)
         return 2
     rows = with_loss(rows, args.reference)
     keys = [k for k in args.by.split(",") if k]

@@ -67,7 +67,7 @@ def test_missing_jobs_are_listed_not_dropped(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "1 job(s) without summary.json" in out and f"- {failed}" in out
     assert main([str(tmp_path / "2_etkf")]) == 2                       # nothing finished: an error, still listed
-    assert f"- {failed}" in capsys.readouterr().out
+    assert f"- {failed}" in capsys.readouterr().err
 
 
 def test_plot_writes_table_rows_and_figures(tmp_path, capsys):
@@ -103,8 +103,9 @@ def test_plot_without_matplotlib_is_one_line(tmp_path, capsys, monkeypatch):
     _job(tmp_path, "0_kf", _row("kf", 0.8, model="ar1"))
     monkeypatch.setitem(sys.modules, "matplotlib", None)            # import matplotlib raises ImportError
     assert main([str(tmp_path), "--plot"]) == 2
-    lines = capsys.readouterr().out.strip().splitlines()
-    assert lines == ["aotorch.report: error: --plot: figures need matplotlib: pip install 'aotorch[plots]'"]
+    out, err = capsys.readouterr()
+    assert out == "" and err.strip().splitlines() == [
+        "aotorch.report: error: --plot: figures need matplotlib: pip install 'aotorch[plots]'"]
     assert not (tmp_path / "report").exists()
 
 
@@ -139,3 +140,11 @@ def test_plot_again_replaces_the_report(tmp_path):
     _job(tmp_path, "1_etkf", _row("etkf", 0.4, model="ar1", members=16))
     assert main([str(tmp_path), "--plot"]) == 0 and main([str(tmp_path), "--plot"]) == 0
     assert len(list((tmp_path / "report").glob("events.out.tfevents.*"))) == 1     # TensorBoard shows it once
+
+
+def test_no_results_is_one_line_on_stderr(tmp_path, capsys):
+    from aotorch.report import main
+
+    assert main([str(tmp_path / "nothing")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.startswith("aotorch.report: error: no summary.json under ") and err.count("\n") == 1
