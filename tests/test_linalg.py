@@ -69,6 +69,13 @@ def _precision(HXf, r_inv, rho):
     return (m - 1) / rho * np.eye(m) + np.swapaxes(Yp, -1, -2) @ (r_inv[..., None] * Yp)
 
 
+def _assert_exact(Xa, Xf, H, y, r_inv, rho, tol=1e-10):
+    """The analysis ensemble's mean and covariance equal the exact Kalman update's (relative error < tol)."""
+    mean, cov = _ensemble_moments(Xa)
+    mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, rho)
+    assert _rel(mean, mean_t) < tol and _rel(cov, cov_t) < tol
+
+
 @pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
 @pytest.mark.parametrize("n,m,p", [(12, 5, 8), (4, 9, 6)])  # m-1 < n, m-1 > n
@@ -81,10 +88,7 @@ def test_etkf_equals_kalman_update_float64(solver, batch, n, m, p, rho, zero_fra
     r_inv[..., 0] = 1.0
     Xa = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=rho, solver=solver)
     assert Xa.shape == Xf.shape and Xa.dtype == torch.float64
-    mean, cov = _ensemble_moments(Xa)
-    mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, rho)
-    assert _rel(mean, mean_t) < 1e-10
-    assert _rel(cov, cov_t) < 1e-10
+    _assert_exact(Xa, Xf, H, y, r_inv, rho)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -94,10 +98,7 @@ def test_etkf_float32_well_conditioned(solver):
     r_inv[..., 0] = 1.0
     Xa = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=1.3, solver=solver)
     assert Xa.dtype == torch.float32
-    mean, cov = _ensemble_moments(Xa)
-    mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, 1.3)
-    assert _rel(mean, mean_t) < 1e-4
-    assert _rel(cov, cov_t) < 1e-4
+    _assert_exact(Xa, Xf, H, y, r_inv, 1.3, tol=1e-4)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -275,9 +276,7 @@ def test_inverse_sqrt_warm_start_from_perturbed_matrix():
     # the analysis is exact with the warm-started (non-symmetric) root
     Xa, W = etkf_analysis(Xf, H @ Xf, y, r_inv, solver="newton_schulz", warm_start=W_prev, return_transform=True)
     assert (W - W.mT).abs().max() > 1e-8
-    mean, cov = _ensemble_moments(Xa)
-    mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, 1.0)
-    assert _rel(mean, mean_t) < 1e-10 and _rel(cov, cov_t) < 1e-10
+    _assert_exact(Xa, Xf, H, y, r_inv, 1.0)
 
 
 def test_newton_schulz_garbage_warm_start_falls_back_to_eigh():
@@ -297,9 +296,7 @@ def test_newton_schulz_garbage_warm_start_falls_back_to_eigh():
     # the fallback entries are eigh's symmetric root, the warm-started ones another (valid) root
     torch.testing.assert_close(W[[1, 3]], W_eigh[[1, 3]], rtol=1e-12, atol=1e-12)
     assert ((W[[0, 2]] - W_eigh[[0, 2]]).abs().amax(dim=(-2, -1)) > 1e-6).all()
-    mean, cov = _ensemble_moments(Xa)
-    mean_t, cov_t = _kalman_truth(Xf, H, y, r_inv, 1.3)
-    assert _rel(mean, mean_t) < 1e-10 and _rel(cov, cov_t) < 1e-10
+    _assert_exact(Xa, Xf, H, y, r_inv, 1.3)
 
 
 def test_newton_schulz_any_warm_start_preserves_the_mean():
