@@ -1,7 +1,10 @@
 """The closed loop: owns time, the two-frame delay line and the WFS noise."""
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -68,6 +71,24 @@ class DivergenceWatch:
         if self.windows and self.bad >= self.windows:
             self._stop(f"the residual ({res:.3g} rad^2) exceeded the open-loop turbulence ({ol:.3g} rad^2) in "
                        f"{self.bad} consecutive log windows, up to frame {k1}")
+
+
+@contextlib.contextmanager
+def _deferred_interrupt():
+    """Hold a Ctrl-C (SIGINT) that arrives inside the block until the block ends, then raise it; so the
+    TensorBoard file holds exactly the frames the interrupt message names. Outside the main thread (where signal
+    handlers cannot be set, e.g. some launchers) the block runs unguarded."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
 
 
 def _sync(device: torch.device) -> None:
@@ -153,10 +174,11 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
                 chunk = sigma2[k_window:k + 1].cpu()
                 watch.check(k_window, chunk, open_loop[k_window:k + 1].cpu())
                 scalars = controller.scalars()          # also where the law checks itself for divergence
-                if logger is not None:
-                    logger.frames(k_window, chunk, window_ms[-1], scalars)
-                    logger.profiler(k, profiler, dict(atm.params(k), noise_variance=noise_variance(k)))
-                t_window, k_window = time.perf_counter(), k + 1
+                with _deferred_interrupt():             # a window is logged whole or not at all
+                    if logger is not None:
+                        logger.frames(k_window, chunk, window_ms[-1], scalars)
+                        logger.profiler(k, profiler, dict(atm.params(k), noise_variance=noise_variance(k)))
+                    t_window, k_window = time.perf_counter(), k + 1
     except KeyboardInterrupt:
         raise RunInterrupted(k, steps, k_window) from None
     _sync(device)
