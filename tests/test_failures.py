@@ -76,3 +76,50 @@ def test_a_full_disk(tmp_path):
     assert proc.returncode == 1
     assert _one_line(proc.stderr).startswith("aotorch: error: cannot write ") and "File too large" in proc.stderr
     assert not (tmp_path / "summary.json").exists()
+
+
+# ------------------------------------------------------------------------------------------- divergence policy
+
+def test_an_unstable_integrator_gain_stops_with_one_line(tmp_path):
+    # g = 1.2 is inside the documented range (0, 2) but unstable with the two-frame delay
+    run_dir = tmp_path / "run"
+    proc = _app([f"hydra.run.dir={run_dir}", "controller.gain=1.2", "sim.steps=600"])
+    assert proc.returncode == 2
+    line = _one_line(proc.stderr)
+    assert line.startswith("aotorch: error: controller 'integrator' diverged: ") and "controller.gain" in line
+    assert not (run_dir / "summary.json").exists()
+
+
+def test_a_two_member_etkf_that_is_worse_than_no_loop_stops(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = _app([f"hydra.run.dir={run_dir}", "controller=etkf", "controller.members=2", "sim.steps=3000"])
+    assert proc.returncode == 2
+    line = _one_line(proc.stderr)
+    assert "controller 'etkf' diverged" in line and "exceeded the open-loop turbulence" in line
+    assert "controller.members" in line
+    assert not (run_dir / "summary.json").exists()
+
+
+def test_divergence_watch_rules():
+    import pytest
+    import torch
+
+    from aotorch.controllers.base import DivergenceError
+    from aotorch.loop import DivergenceWatch
+
+    law = type("Law", (), {"name": "law", "divergence_hint": "hint"})()
+    ol, good, worse = torch.full((10,), 10.0), torch.full((10,), 1.0), torch.full((10,), 11.0)
+    watch = DivergenceWatch(law, windows=3)
+    for chunk in (worse, worse, good, worse, worse):        # never three in a row: no alarm
+        watch.check(0, chunk, ol)
+    with pytest.raises(DivergenceError, match="3 consecutive log windows, up to frame 109; hint"):
+        watch.check(100, worse, ol)
+    off = DivergenceWatch(law, windows=0)                   # 0: the consecutive rule is off ...
+    for _ in range(10):
+        off.check(0, worse, ol)
+    with pytest.raises(DivergenceError, match=r"grew to 1\.1e\+04 rad\^2"):   # ... growth without bound is not
+        off.check(0, torch.full((10,), 1.1e4), ol)
+    nan = good.clone()
+    nan[4] = float("nan")
+    with pytest.raises(DivergenceError, match="non-finite residual at frame 24"):
+        off.check(20, nan, ol)
