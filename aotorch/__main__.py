@@ -9,6 +9,7 @@ import traceback
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException
+from hydra.types import RunMode
 from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
@@ -18,6 +19,9 @@ from .linalg import RiccatiError
 from .loop import RunInterrupted
 from .run import default_threads, run_experiment, set_threads
 from .schema import ConfigError
+
+# jobs of this process's multirun that diverged or whose Riccati solve failed: the sweep goes on without them
+FAILED_JOBS: list[str] = []
 
 
 def fail(message: str, status: int = 2) -> None:
@@ -45,7 +49,15 @@ def main(cfg: DictConfig) -> float:
         if run.sim.threads is None:       # a parallel launcher's jobs share the cores
             set_threads(launcher_threads(hydra_cfg.launcher))
         summary = run_experiment(run, run_dir)
-    except (ConfigError, RiccatiError, DivergenceError) as err:
+    except (RiccatiError, DivergenceError) as err:
+        if hydra_cfg.mode != RunMode.MULTIRUN:
+            fail(str(err))
+        # in a sweep a diverged law is a result (e.g. figure 3's LETKF without piston removal at small m): this
+        # job writes no summary.json, aotorch.report lists it, the other jobs run
+        print(f"aotorch: error: job {hydra_cfg.job.num} ({run_dir}): {err}", file=sys.stderr)
+        FAILED_JOBS.append(run_dir)
+        return float("nan")
+    except ConfigError as err:
         fail(str(err))
     except RunInterrupted as err:
         print(f"aotorch: interrupted at frame {err.frame} of {err.steps}; the TensorBoard file in {run_dir} holds "
@@ -77,6 +89,9 @@ def cli() -> None:
     os.environ["HYDRA_FULL_ERROR"] = "1"       # let composition errors reach us instead of Hydra's report
     try:
         main()
+        if FAILED_JOBS:
+            fail(f"{len(FAILED_JOBS)} job(s) of the sweep failed (lines above, no summary.json); the others finished",
+                 status=1)
     except (HydraException, OmegaConfBaseException) as err:
         if full_error:
             raise

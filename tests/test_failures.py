@@ -123,3 +123,14 @@ def test_divergence_watch_rules():
     nan[4] = float("nan")
     with pytest.raises(DivergenceError, match="non-finite residual at frame 24"):
         off.check(20, nan, ol)
+
+
+def test_a_diverged_job_does_not_stop_its_sweep(tmp_path):
+    sweep = tmp_path / "sweep"
+    proc = _app(["-m", f"hydra.sweep.dir={sweep}", "controller.gain=1.2,0.4", "sim.steps=600"])
+    assert proc.returncode == 1
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("aotorch: error:")]
+    assert len(errors) == 2 and "job 0 (" in errors[0] and "diverged" in errors[0], proc.stderr
+    assert errors[1] == ("aotorch: error: 1 job(s) of the sweep failed (lines above, no summary.json); "
+                         "the others finished")
+    assert [p.parent.name.split("_")[0] for p in sweep.glob("*/summary.json")] == ["1"]
