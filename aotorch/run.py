@@ -114,8 +114,12 @@ class Built(NamedTuple):
 def build_run(run: RunConfig) -> Built:
     """System, shared turbulence model (Kalman-type laws only) and controller of a validated run config."""
     system = build_system(run)
-    model = build_turbulence_model(run, system.plant) if CONTROLLERS[run.controller.name].cls.needs_model else None
-    return Built(system, model, build_controller(system.plant, run.controller, model=model, seed=run.sim.seed))
+    needs_model = CONTROLLERS[run.controller.name].cls.needs_model
+    model = build_turbulence_model(run, system.plant) if needs_model else None
+    controller = build_controller(system.plant, run.controller, model=model, seed=run.sim.seed)
+    if needs_model:                 # the Kalman-type laws command through the DM fit: build it (or read it from
+        _ = system.plant.fit_matrix  # the cache) with the run, not inside the first timed step
+    return Built(system, model, controller)
 
 
 def draw_geometry(run: RunConfig, geometry: Geometry, run_dir: str) -> list[str]:

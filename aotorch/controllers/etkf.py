@@ -86,7 +86,6 @@ class ETKF(Controller):
         super().__init__(plant, cfg)
         self.model = model
         self.m = cfg.members
-        _ = plant.fit_matrix                   # built (or read from the cache) now, not in the first step
         dev = plant.device
         self.set_noise_variance(plant.noise_variance)
         self.generator = torch.Generator(device=dev)

@@ -76,7 +76,6 @@ class KalmanFilter(Controller):
         super().__init__(plant, cfg)
         self.model = model
         self.D = plant.fried.dense()
-        _ = plant.fit_matrix                   # built (or read from the cache) now, not in the first step
         self.noise_variance = plant.noise_variance
         self.retunes, self.retune_s, self.retune_latency_frames = 0, 0.0, None
         self._apply(self._gain())
