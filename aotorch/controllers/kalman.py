@@ -75,7 +75,7 @@ class KalmanFilter(Controller):
     def __init__(self, plant, cfg: KFConfig, *, model, seed=0):
         super().__init__(plant, cfg)
         self.model = model
-        self.D = plant.fried.dense()
+        self.D = plant.fried.dense().to("cpu", torch.float64)     # [p, n_act], for the offline solves only
         self.noise_variance = plant.noise_variance
         self.retunes, self.retune_s, self.retune_latency_frames = 0, 0.0, None
         self._apply(self._gain())
@@ -101,7 +101,7 @@ class KalmanFilter(Controller):
         def compute() -> dict:
             t0 = time.perf_counter()
             try:
-                P, iterations = reduced_riccati(model.a, self.D.to("cpu", torch.float64), model.driving_covariance(),
+                P, iterations = reduced_riccati(model.a, self.D, model.driving_covariance(),
                                                 self.r_var, cfg.tol, cfg.max_iter)
             except RiccatiError as err:
                 raise RiccatiError(f"kf Riccati solve (controller.tol={cfg.tol}, controller.max_iter="
@@ -121,7 +121,7 @@ class KalmanFilter(Controller):
         P, solve_s, iterations, hit = self._solve()
         dev, dt = self.plant.device, self.plant.dtype
         a = self.model.a
-        H = augmented_gain(flush_tiny(P), a, self.D.to("cpu", torch.float64), self.r_var)
+        H = augmented_gain(flush_tiny(P), a, self.D, self.r_var)
         n = self.n_act
         # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
         A1H = flush_tiny(torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt))     # no subnormals in the step
