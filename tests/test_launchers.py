@@ -125,9 +125,10 @@ def test_slurm_example_extends_submitit_slurm():
 
 def grid_jobs(experiment, command_line=()):
     """The jobs the aotorch_grid sweeper of ``experiment`` makes of ``command_line``, each as a sorted tuple."""
+    cfg = hydra_config([f"experiment={experiment}"]).hydra.sweeper
+    # imported after Hydra's first plugin scan, which re-executes hydra's core plugin modules (BasicSweeper)
     from hydra_plugins.aotorch_grid_sweeper.grid_sweeper import GridSweeper
 
-    cfg = hydra_config([f"experiment={experiment}"]).hydra.sweeper
     sweeper = GridSweeper(None, dict(cfg.params), [dict(g) for g in cfg.grids])
     sweeper.hydra_context = SimpleNamespace(config_loader=None)
     overrides = OverridesParser.create().parse_overrides(list(command_line))
@@ -147,6 +148,7 @@ def test_grid_sweeper_runs_the_union_of_the_grids():
 
 
 def test_grid_sweeper_runs_a_job_of_overlapping_grids_once():
+    hydra_config([])                   # Hydra's plugin scan first (see grid_jobs)
     from hydra_plugins.aotorch_grid_sweeper.grid_sweeper import GridSweeper
 
     sweeper = GridSweeper(None, {"sim.seed": "0,1"}, [{"controller": "kf"}, {"controller": "kf,etkf"}])
@@ -154,6 +156,40 @@ def test_grid_sweeper_runs_a_job_of_overlapping_grids_once():
     batches = sweeper.split_arguments([], None)
     assert sorted(tuple(sorted(job)) for job in batches[0]) == [(f"controller={law}", f"sim.seed={s}")
                                                                 for law in ("etkf", "kf") for s in (0, 1)]
+
+
+def composed_grid_jobs(experiment, command_line=()):
+    """The jobs of ``experiment``'s sweep as a Hydra run makes them: a real config loader, so duplicates are found
+    by the composed config (the sweeper's ``identity``)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        master = compose("config", overrides=[f"experiment={experiment}"], return_hydra_config=True)
+        from hydra_plugins.aotorch_grid_sweeper.grid_sweeper import GridSweeper
+        cfg = master.hydra.sweeper
+        sweeper = GridSweeper(None, dict(cfg.params), [dict(g) for g in cfg.grids])
+        sweeper.config = master
+        sweeper.hydra_context = SimpleNamespace(config_loader=GlobalHydra.instance().config_loader())
+        overrides = OverridesParser.create().parse_overrides(list(command_line))
+        return [dict(o.split("=", 1) for o in job) for batch in sweeper.split_arguments(overrides, None)
+                for job in batch]
+
+
+def test_grid_sweeper_runs_each_composed_experiment_once():
+    # the command line's law replaces every grid's: the KF grid and the ETKF grid become LETKF jobs that the
+    # LETKF grid already holds (the KF grid's with the default m = 64 and piston=remove)
+    jobs = composed_grid_jobs("fig3", ["controller=letkf"])
+    assert len(jobs) == 2 * 5
+    assert sorted((j.get("controller.piston", "remove"), int(j.get("controller.members", 64))) for j in jobs) == \
+        [(p, m) for p in ("none", "remove") for m in (16, 32, 64, 128, 197)]
+    # by their overrides alone (no config loader) the same LETKF jobs look different: piston and members given
+    # or left to the defaults
+    assert len(grid_jobs("fig3", ["controller=letkf"])) == 1 + 5 + 2 * 5
+    # the command line's m = 64 replaces each grid's: one job
+    assert len(composed_grid_jobs("fig2", ["controller=etkf", "controller.members=64", "noise=low",
+                                           "sim.seed=0"])) == 1
+    # different experiments stay apart
+    assert len(composed_grid_jobs("nonstationary_sweep")) == 2 * (1 + 2 + 2 * 2)
 
 
 def test_threads_per_job_follow_the_launcher():

@@ -6,8 +6,10 @@ controller.members=16,64`` cannot be one Cartesian product. Here the sweep is
     jobs = union over g in grids of  product(params, grids[g], command line)
 
 where ``params`` holds the axes every law shares (noise, seeds) and each entry of ``grids`` the law's own; for a
-key set twice, the command line wins over a grid, a grid over ``params``. Identical jobs run once, in the order
-first met. Everything else (batches of ``max_batch_size``, multirun.yaml, the validation of each batch, the
+key set twice, the command line wins over a grid, a grid over ``params``. Jobs that compose the same experiment
+run once, in the order first met: the identity of a job is its composed config without Hydra's own node, with its
+interpolations resolved, so ``controller.members=64`` given explicitly and the law's default 64 are one job, and
+``experiment=fig3 controller=letkf`` runs the ten LETKF jobs once each, not once per grid. Everything else (batches of ``max_batch_size``, multirun.yaml, the validation of each batch, the
 launcher: basic, joblib, submitit) is Hydra's basic sweeper::
 
     hydra:
@@ -19,6 +21,7 @@ launcher: basic, joblib, submitit) is Hydra's basic sweeper::
 """
 # no "from __future__ import annotations": Hydra executes plugin modules before they are in sys.modules, where
 # dataclasses would look the string annotations up
+import json
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional
 
@@ -26,6 +29,8 @@ from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.config_store import ConfigStore
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 
 @dataclass
@@ -54,9 +59,27 @@ class GridSweeper(BasicSweeper):
         """The batches of jobs (each a list of 'key=value' overrides) of the union of the grids."""
         parser = OverridesParser.create(config_loader=self.hydra_context.config_loader)
         jobs: List[List[str]] = []
+        seen = set()
         for grid in self.grids:
             own = parser.parse_overrides([f"{k}={v}" for k, v in {**self.params, **grid}.items()])
             for job in BasicSweeper.split_arguments(own + list(overrides), None)[0]:
-                if job not in jobs:
+                identity = self.identity(job)
+                if identity not in seen:
+                    seen.add(identity)
                     jobs.append(job)
         return list(self.split_overrides_to_chunks(jobs, max_batch_size))
+
+    def identity(self, job: List[str]) -> str:
+        """What makes a job the experiment it is: its composed config minus ``hydra``, interpolations resolved
+        (unresolved where a value reads Hydra's node), as sorted JSON. Without a config loader (the sweeper
+        outside a Hydra run), the job's overrides as a key -> value map."""
+        loader = getattr(getattr(self, "hydra_context", None), "config_loader", None)
+        if loader is None or getattr(self, "config", None) is None:
+            return json.dumps(dict(o.split("=", 1) for o in job), sort_keys=True)
+        composed = OmegaConf.to_container(loader.load_sweep_config(self.config, list(job)), resolve=False)
+        composed.pop("hydra", None)
+        try:
+            composed = OmegaConf.to_container(OmegaConf.create(composed), resolve=True)
+        except (OmegaConfBaseException, ValueError):      # an interpolation into hydra's node: unresolved
+            pass
+        return json.dumps(composed, sort_keys=True, default=str)
