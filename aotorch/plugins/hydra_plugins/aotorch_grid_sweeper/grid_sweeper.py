@@ -9,7 +9,8 @@ where ``params`` holds the axes every law shares (noise, seeds) and each entry o
 key set twice, the command line wins over a grid, a grid over ``params``. Jobs that compose the same experiment
 run once, in the order first met: the identity of a job is its composed config without Hydra's own node, with its
 interpolations resolved, so ``controller.members=64`` given explicitly and the law's default 64 are one job, and
-``experiment=fig3 controller=letkf`` runs the ten LETKF jobs once each, not once per grid. Everything else (batches of ``max_batch_size``, multirun.yaml, the validation of each batch, the
+``experiment=fig3 controller=letkf`` runs the ten LETKF jobs once each, not once per grid.
+Everything else (batches of ``max_batch_size``, multirun.yaml, the validation of each batch, the
 launcher: basic, joblib, submitit) is Hydra's basic sweeper::
 
     hydra:
