@@ -48,18 +48,19 @@ class DeformableMirror:
         dc = rc[:, None, 1] - rc[None, :, 1]
         return torch.exp(math.log(self.coupling) * (dr ** 2 + dc ** 2))
 
-    def fit_matrix(self) -> torch.Tensor:
+    def fit_matrix(self, dtype: torch.dtype | None = None) -> torch.Tensor:
         """F = M_a^{-1} [n_act, n_act]: commands whose surface interpolates a phase given at the actuators.
 
         The control laws estimate the phase only at the actuator positions; u = F phi makes the DM surface
         equal phi there (N u)(x_a) = phi_a, and the Gaussian influence functions interpolate in between.
         M_a is symmetric positive definite (condition number about 15 for c = 0.3), so F is well conditioned.
+        Returned in ``dtype`` (default: the DM's).
         """
         from .linalg import flush_tiny
 
         # in float64 with the subnormal far couplings set to 0 (40 m: 2.7 s instead of 40 s in float32)
         m = flush_tiny(self.influence_at_actuators().to(torch.float64))
-        return flush_tiny(torch.cholesky_inverse(torch.linalg.cholesky(m))).to(self.dtype)
+        return flush_tiny(torch.cholesky_inverse(torch.linalg.cholesky(m))).to(dtype or self.dtype)
 
     def minimum_variance_fit(self, L0: float, chunk: int = 8192) -> torch.Tensor:
         """F = (N_P^T N_P)^{-1} N_P^T Sigma_pa Sigma_aa^{-1} [n_act, n_act]: the commands minimising

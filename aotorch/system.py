@@ -56,8 +56,18 @@ class Plant:
 
     @cached_property
     def interaction_matrix(self) -> torch.Tensor:
-        """M_int = S N [p, n_act], the true slopes of each actuator poke."""
-        return self.dm.interaction_matrix(self.wfs)
+        """M_int = S N [p, n_act], the true slopes of each actuator poke.
+
+        Fried WFS: the map of :meth:`dm_slopes` applied to every poke at once. Poke b puts the surface
+        (C H^T)[:, r_b] (C H^T)[:, c_b]^T on the subaperture corners, so the corner values at the actuators are
+        G[a, b] = (C H^T)[r_a, r_b] (C H^T)[c_a, c_b]  [n_act, n_act] and M_int = D G (sparse D): 40 m in about
+        a second instead of 5177 full-surface pokes (85 s). The gradient WFS pokes the full surface."""
+        if self.wfs.model != "fried":
+            return self.dm.interaction_matrix(self.wfs)
+        rc = torch.as_tensor(self.geometry.actuator_rc, device=self.device)
+        Hc = self._corner_influence
+        G = Hc[rc[:, 0]][:, rc[:, 0]] * Hc[rc[:, 1]][:, rc[:, 1]]
+        return self.fried.apply(G)
 
     @cached_property
     def _corner_influence(self) -> torch.Tensor:
@@ -85,11 +95,16 @@ class Plant:
     @cached_property
     def fit_matrix(self) -> torch.Tensor:
         """F [n_act, n_act]: phase at the actuators -> commands, by ``dm_fit``: ``interpolate``
-        (DeformableMirror.fit_matrix) or ``minimum_variance`` (DeformableMirror.minimum_variance_fit, cached under
-        a fingerprint of the geometry, the coupling and L0)."""
-        if self.dm_fit == "interpolate":
-            return self.dm.fit_matrix()
+        (DeformableMirror.fit_matrix, cached under a fingerprint of the geometry and the coupling) or
+        ``minimum_variance`` (DeformableMirror.minimum_variance_fit, cached under a fingerprint of the geometry,
+        the coupling and L0).
+        """
         g = self.geometry
+        if self.dm_fit == "interpolate":            # float64 M_a^{-1}: 40 m 5 s, cached; cast as dm.fit_matrix does
+            key = fingerprint("fit-interpolate", 1, g, self.dm.coupling)
+            compute = lambda: self.dm.fit_matrix(dtype=torch.float64).cpu()     # noqa: E731
+            fit, _ = self.cache.get("fiti", key, compute)
+            return fit.to(self.device, self.dtype)
         flop = 2 * int(g.pupil.sum()) * g.n_actuators ** 2
         compute = lambda: self.dm.minimum_variance_fit(self.L0)      # noqa: E731
         if flop > 1e10:

@@ -126,3 +126,6 @@ def test_pol_slopes_of_the_dm_are_those_of_its_surface(model):
     ref = plant.wfs.slopes(plant.dm.surface(u))
     torch.testing.assert_close(plant.dm_slopes(u), ref, rtol=0, atol=1e-12)
     torch.testing.assert_close(plant.interaction_matrix @ u, ref, rtol=0, atol=1e-12)
+    # column by column: each actuator poked through the full DM surface and the WFS
+    torch.testing.assert_close(plant.interaction_matrix, plant.dm.interaction_matrix(plant.wfs), rtol=0,
+                               atol=1e-12)

@@ -347,12 +347,17 @@ def test_riccati_cache(tmp_path):
     assert system.plant.cache.directory == str(tmp_path)
     first = _kf(system, cache_dir=str(tmp_path))
     assert first.summary()["riccati_cache_hit"] is False
-    files = [f for f in os.listdir(tmp_path) if f.endswith(".pt")]
-    assert len(files) == 1 and files[0].startswith("kf-")
+    files = sorted(f.split("-")[0] for f in os.listdir(tmp_path) if f.endswith(".pt"))
+    assert files == ["kf", "kfgain"]                   # P and the gain formed from it
     second = _kf(system, cache_dir=str(tmp_path))
     summary = second.summary()
     assert summary["riccati_cache_hit"] is True
     assert torch.equal(first.A1H, second.A1H)
+    # the cached gain is K = P D^T (D P D^T + R)^{-1}, here by a dense solve; A1 H = [a^2 K; a K]
+    P, D, a, r = second.P.double(), second.D, second.a, second.r_var
+    K = torch.linalg.solve(D @ P @ D.T + r * torch.eye(D.shape[0], dtype=D.dtype), D @ P).T
+    torch.testing.assert_close(second.A1H, torch.cat([a * a * K, a * K]).to(second.A1H.dtype), rtol=1e-9,
+                               atol=1e-12)
     assert torch.equal(first.P, second.P)
     assert summary["riccati_s"] > 0
     assert summary["ar1"] == 0.98
@@ -361,6 +366,24 @@ def test_riccati_cache(tmp_path):
     third = _kf(system, cache_dir=str(tmp_path), ar1=0.9)
     assert third.summary()["riccati_cache_hit"] is False
     assert not torch.equal(third.A1H, first.A1H)
+
+
+def test_integrator_reconstructor_cache(tmp_path):
+    """The integrator's reconstructor is an offline result: cached, read back equal, and equal to the Tikhonov
+    least squares R = (M^T M + alpha s_max I)^{-1} M^T (piston removed) computed here with numpy."""
+    from aotorch.controllers.integrator import reconstructor
+
+    system = _system(cache_dir=str(tmp_path))
+    plant = system.plant
+    first = reconstructor(plant, 1e-3)
+    assert [f.split("-")[0] for f in os.listdir(tmp_path) if f.endswith(".pt")] == ["rec"]
+    torch.testing.assert_close(reconstructor(plant, 1e-3), first, rtol=0, atol=0)
+    M = plant.interaction_matrix.double().numpy()
+    mtm = M.T @ M
+    ref = np.linalg.solve(mtm + 1e-3 * np.linalg.eigvalsh(mtm)[-1] * np.eye(len(mtm)), M.T)
+    np.testing.assert_allclose(first.double().numpy(), ref - ref.mean(axis=0), rtol=0, atol=1e-9)
+    assert not torch.equal(reconstructor(plant, 1e-2), first)        # another alpha, another entry
+    assert len([f for f in os.listdir(tmp_path) if f.endswith(".pt")]) == 2
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -141,6 +141,7 @@ def test_grid_sweeper_runs_the_union_of_the_grids():
     assert not [j for j in fig2 if "controller=kf" in j and any(o.startswith("controller.members") for o in j)]
     assert len(grid_jobs("fig3")) == 1 + 5 + 2 * 5
     assert len(grid_jobs("nonstationary_sweep")) == 2 * (1 + 2 + 2 * 2)
+    assert len(grid_jobs("nonstationary_drift_sweep")) == len(grid_jobs("nonstationary_noise_sweep")) == 14
     # the command line wins over the shared params (and would over a grid's own keys)
     seeds = grid_jobs("fig2", ["sim.seed=7", "noise=low"])
     assert len(seeds) == 6 and all("sim.seed=7" in j and "noise=low" in j for j in seeds)

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..cache import announced, fingerprint
 from ..schema import bounded
 from .base import Controller
 
@@ -34,6 +35,21 @@ def regularised_reconstructor(m_int: torch.Tensor, alpha: float) -> torch.Tensor
     return rec - rec.mean(dim=0, keepdim=True)
 
 
+def reconstructor(plant, alpha: float) -> torch.Tensor:
+    """:func:`regularised_reconstructor` of the plant's M_int [n_act, p], in the plant's dtype: an offline result
+    (40 m: 2.7e12 flop, minutes on 2 cores), cached under a fingerprint of the geometry, the DM coupling, the WFS
+    model, alpha and the dtype it is computed in."""
+    key = fingerprint("rec", 1, plant.geometry, plant.dm.coupling, plant.wfs.model, alpha, str(plant.dtype))
+    compute = lambda: regularised_reconstructor(plant.interaction_matrix, alpha).cpu()     # noqa: E731
+    n, p = plant.geometry.n_actuators, plant.geometry.n_slopes
+    if n > 1000:
+        flop = 4 * n * n * p
+        compute = announced(f"computing the integrator's reconstructor of {n} actuators (about {flop:.1e} flop; "
+                            f"cached)", compute)
+    rec, _ = plant.cache.get("rec", key, compute)
+    return rec.to(plant.device, plant.dtype)
+
+
 class Integrator(Controller):
     """u_k = u_{k-1} + g R y_k (``gain`` g, ``regularisation`` alpha of :func:`regularised_reconstructor`)."""
 
@@ -42,7 +58,7 @@ class Integrator(Controller):
 
     def __init__(self, plant, cfg: IntegratorConfig, **kwargs):
         super().__init__(plant, cfg, **kwargs)
-        self.rec = cfg.gain * regularised_reconstructor(plant.interaction_matrix, cfg.regularisation)
+        self.rec = cfg.gain * reconstructor(plant, cfg.regularisation)
         self.reset()
 
     def reset(self) -> None:

@@ -64,8 +64,9 @@ class KalmanFilter(Controller):
 
     (a, Q) from the run's shared :class:`aotorch.turbulence_model.TurbulenceModel`, R = (noise_variance +
     ``model_noise``) I, F = Plant.fit_matrix (``dm.fit``), shared with the ensemble laws. Per step only
-    matrix-vector work. The gain is cached on disk under a fingerprint of the geometry, the model state, R and the
-    solver settings. ``mode=retune`` re-solves when the turbulence parameters change (:meth:`turbulence_changed`).
+    matrix-vector work. P (the Riccati solution) and the gain formed from it (40 m: 3e12 flop) are cached on
+    disk under a fingerprint of the geometry, the model state, R and the solver settings. ``mode=retune`` re-solves
+    when the turbulence parameters change (:meth:`turbulence_changed`).
     """
 
     name = "kf"
@@ -121,10 +122,19 @@ class KalmanFilter(Controller):
         P, solve_s, iterations, hit = self._solve()
         dev, dt = self.plant.device, self.plant.dtype
         a = self.model.a
-        H = augmented_gain(flush_tiny(P), a, self.D, self.r_var)
-        n = self.n_act
+        n, p = self.n_act, self.D.shape[0]
+
+        def compute() -> dict:             # K = P D^T (D P D^T + R)^{-1}, float64 [n_act, p]
+            return {"K": augmented_gain(flush_tiny(P), a, self.D, self.r_var)[n:].clone()}    # own storage
+
+        if n > 1000:                       # D P D^T, a p x p Cholesky and n_act solves: 40 m 3e12 flop
+            flop = 2 * n * n * p + 4 * p * p * n + p ** 3 / 3
+            compute = announced(f"forming the Kalman gain of {n} actuators from P (about {flop:.1e} flop; cached)",
+                                compute)
+        K = self.plant.cache.get("kfgain", self.cache_key(), compute)[0]["K"]
+        aK = a * K
         # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
-        A1H = flush_tiny(torch.cat([a * H[:n], H[:n]], dim=0).to(dev, dt))     # no subnormals in the step
+        A1H = flush_tiny(torch.cat([a * aK, aK], dim=0).to(dev, dt))     # no subnormals in the step
         return {"a": a, "P": P.to(dev, dt), "A1H": A1H,
                 "riccati_s": solve_s, "iterations": iterations, "hit": hit}
 
