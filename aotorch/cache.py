@@ -149,14 +149,19 @@ class Cache:
         if not os.path.exists(path):
             return None
         try:
+            # one open file: an entry replaced meanwhile (rename) does not change what this descriptor reads, so
+            # the bytes loaded are the bytes checked; the payload is hashed and loaded in place, never copied
             with open(path, "rb") as f:
-                blob = f.read()
-            header, _, payload = blob.partition(b"\n")
-            digest, stored_key = header[len(_MAGIC):].split(b" ") if header.startswith(_MAGIC) else (b"", b"")
-            if stored_key.decode() != key or hashlib.sha256(payload).hexdigest() != digest.decode():
-                warn(f"cache entry {path} is damaged (checksum or key mismatch): recomputing it")
-                return None
-            return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+                header = f.readline().rstrip(b"\n")
+                digest, stored_key = header[len(_MAGIC):].split(b" ") if header.startswith(_MAGIC) else (b"", b"")
+                h = hashlib.sha256()
+                for chunk in iter(lambda: f.read(1 << 24), b""):
+                    h.update(chunk)
+                if stored_key.decode() != key or h.hexdigest() != digest.decode():
+                    warn(f"cache entry {path} is damaged (checksum or key mismatch): recomputing it")
+                    return None
+                f.seek(len(header) + 1)
+                return torch.load(f, map_location="cpu", weights_only=True)
         except (OSError, ValueError, RuntimeError, EOFError, UnicodeDecodeError) as err:
             warn(f"cache entry {path} cannot be read ({err}): recomputing it")
             return None
