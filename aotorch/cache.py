@@ -2,8 +2,10 @@
 
 * :func:`fingerprint` hashes the typed objects a computation depends on (dataclasses, numpy arrays, tensors,
   numbers, strings, containers), field by field, so a key cannot forget a field.
-* :class:`Cache` stores each value with the SHA-256 of its bytes; a missing, unreadable, truncated or damaged
-  entry is recomputed and replaced atomically with one warning line on stderr, never used.
+* :class:`Cache` stores each value with a CRC-32 of its bytes (v2 entries; v1 entries, checked by SHA-256, are
+  still read); a missing, unreadable, truncated or damaged entry is recomputed and replaced atomically with one
+  warning line on stderr, never used. CRC-32 detects the damage a cache meets (truncation, flipped bits) at
+  ~2 GB/s on this CPU, SHA-256 at ~0.2 GB/s (a 40 m KF entry is 0.6 GB).
 * :func:`write_atomic` writes through a temporary file in the same directory and a rename, so a reader (or a
   concurrent sweep job computing the same entry) never sees half a file.
 """
@@ -17,12 +19,27 @@ import math
 import os
 import sys
 import tempfile
+import zlib
 from typing import Any, Callable
 
 import numpy as np
 import torch
 
-_MAGIC = b"aotorch-cache-v1 "
+_MAGIC = b"aotorch-cache-v2 "            # + crc32 hex of the payload
+_MAGIC_V1 = b"aotorch-cache-v1 "         # + sha256 hex of the payload (read only)
+
+
+class _Crc32:
+    """hashlib-like running CRC-32 (zlib)."""
+
+    def __init__(self, data: bytes = b""):
+        self.value = zlib.crc32(data)
+
+    def update(self, chunk) -> None:
+        self.value = zlib.crc32(chunk, self.value)
+
+    def hexdigest(self) -> str:
+        return f"{self.value:08x}"
 
 
 def _encode(obj: Any, h) -> None:
@@ -114,7 +131,7 @@ def announced(message: str, compute: Callable[[], Any]) -> Callable[[], Any]:
 class Cache:
     """A directory of checksummed results, ``<directory>/<prefix>-<key[:20]>.pt``.
 
-    Each file is ``_MAGIC + sha256(payload) + key + newline + payload``, payload = ``torch.save(value)``.
+    Each file is ``_MAGIC + crc32(payload) + " " + key + newline + payload``, payload = ``torch.save(value)``.
 
     Parameters
     ----------
@@ -153,8 +170,9 @@ class Cache:
             # the bytes loaded are the bytes checked; the payload is hashed and loaded in place, never copied
             with open(path, "rb") as f:
                 header = f.readline().rstrip(b"\n")
-                digest, stored_key = header[len(_MAGIC):].split(b" ") if header.startswith(_MAGIC) else (b"", b"")
-                h = hashlib.sha256()
+                magic = next((m for m in (_MAGIC, _MAGIC_V1) if header.startswith(m)), None)
+                digest, stored_key = header[len(magic):].split(b" ") if magic else (b"", b"")
+                h = hashlib.sha256() if magic == _MAGIC_V1 else _Crc32()
                 for chunk in iter(lambda: f.read(1 << 24), b""):
                     h.update(chunk)
                 if stored_key.decode() != key or h.hexdigest() != digest.decode():
@@ -170,7 +188,7 @@ class Cache:
         buf = io.BytesIO()
         torch.save(value, buf)
         payload = buf.getvalue()
-        header = _MAGIC + hashlib.sha256(payload).hexdigest().encode() + b" " + key.encode() + b"\n"
+        header = _MAGIC + _Crc32(payload).hexdigest().encode() + b" " + key.encode() + b"\n"
         write_atomic(self.path(prefix, key), header + payload)
 
     def get(self, prefix: str, key: str, compute: Callable[[], Any]) -> tuple[Any, bool]:

@@ -152,6 +152,34 @@ def test_damaged_cache_entries_are_recomputed(tmp_path, capsys):
     assert build_run(run).controller.cache_hit is True          # replaced by a good entry
 
 
+def test_v1_cache_entries_are_read_and_checked(tmp_path, capsys):
+    """Entries written before CRC-32 (v1: SHA-256 of the payload) are still used, and still checked."""
+    import hashlib
+    import io
+
+    import torch
+
+    from aotorch.cache import Cache
+
+    cache = Cache(str(tmp_path))
+    value = {"P": torch.arange(1000.0)}
+    buf = io.BytesIO()
+    torch.save(value, buf)
+    payload = buf.getvalue()
+    path = Path(cache.path("kf", "k" * 64))
+    path.write_bytes(b"aotorch-cache-v1 " + hashlib.sha256(payload).hexdigest().encode() + b" " + b"k" * 64 +
+                     b"\n" + payload)
+    assert torch.equal(cache.load("kf", "k" * 64)["P"], value["P"])
+    blob = bytearray(path.read_bytes())
+    blob[-100] ^= 0x40
+    path.write_bytes(bytes(blob))
+    assert cache.load("kf", "k" * 64) is None and "damaged" in capsys.readouterr().err
+    # a new entry is v2, CRC-32
+    cache.store("kf", "k" * 64, value)
+    assert path.read_bytes().startswith(b"aotorch-cache-v2 ") and torch.equal(cache.load("kf", "k" * 64)["P"],
+                                                                             value["P"])
+
+
 def test_unusable_cache_dir_is_a_config_error(tmp_path):
     afile = tmp_path / "afile"
     afile.write_text("x")
