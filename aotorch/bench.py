@@ -38,12 +38,15 @@ TELESCOPES = ("8m", "16m", "40m")
 LAWS = ("etkf", "letkf")
 
 
-def _config(telescope: str, law: str, members: int, device: str, dtype: str, solver: str):
-    """The app's own config (conf/) for this law, with divergence checks off (random slopes are not turbulence)."""
+def _config(telescope: str, law: str, members: int, device: str, dtype: str, solver: str,
+            domains_per_side: int | None = None):
+    """The app's own config (conf/) for this law, with divergence checks off (random slopes are not turbulence);
+    ``domains_per_side`` (LETKF) None: the telescope's."""
+    partition = [f"controller.domains_per_side={domains_per_side}"] if domains_per_side else []
     return compose([f"telescope={telescope}", f"controller={law}", f"controller.members={members}",
                     f"controller.solver={solver}", "controller.divergence_ratio=1e30", "controller.collapse_ratio=0",
                     f"sim.device={device}", f"sim.dtype={dtype}", "sim.steps=2", "sim.burn_in=0",
-                    "sim.progress=false"])
+                    "sim.progress=false", *partition])
 
 
 def _time(fn, device: torch.device, warmup: int, repeats: int) -> list[float]:
@@ -97,10 +100,10 @@ def _frame(system, u: torch.Tensor):
 
 
 def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, solver: str, warmup: int,
-              repeats: int, loops: bool) -> dict:
+              repeats: int, loops: bool, domains_per_side: int | None = None) -> dict:
     """One row: build, step, stages, analysis, loops over domains, GEMM rate and floor."""
     t0 = time.perf_counter()
-    built = build_run(parse_config(_config(telescope, law, members, device, dtype, solver)))
+    built = build_run(parse_config(_config(telescope, law, members, device, dtype, solver, domains_per_side)))
     build_s = time.perf_counter() - t0
     system, ctrl = built.system, built.controller
     plant = system.plant
@@ -136,6 +139,7 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     flops = analysis_flops(B, n_rows, p_rows, members, solver, iterations=5)
     row = {"telescope": telescope, "law": law, "members": members, "device": str(dev), "dtype": dtype,
            "solver": solver, "threads": torch.get_num_threads(), "domains": B, "n_rows": n_rows, "p_rows": p_rows,
+           "domains_per_side": ctrl.cfg.domains_per_side if law == "letkf" else None,
            "build_s": build_s, "step_ms": statistics.median(step_ms), "analysis_ms": analysis_ms,
            "kernels_ms": kernel_ms, "stages_ms": stages_ms, "analysis_gflop": flops / 1e9,
            "gflops": flops / 1e6 / sum(kernel_ms.values()), "gemm_gflops": rate, "floor_ms": flops / 1e6 / rate,
@@ -208,6 +212,8 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=3, help="untimed steps first (default 3)")
     ap.add_argument("--repeats", type=int, default=20, help="timed steps, median reported (default 20)")
     ap.add_argument("--no-loops", action="store_true", help="skip the per-domain loops (torch, numpy)")
+    ap.add_argument("--domains-per-side", default="", help="comma list of LETKF partitions to time (default: the "
+                    "telescope's; e.g. 9,12,16 at 40 m)")
     ap.add_argument("--json", help="write the results to this file (atomically)")
     args = ap.parse_args(argv)
     telescopes = [t for t in args.telescope.split(",") if t]
@@ -221,16 +227,24 @@ def main(argv=None) -> int:
             raise ConfigError(f"--solver: must be one of {', '.join(SOLVERS)}, got {args.solver!r}")
         if args.members < 2 or args.repeats < 1 or args.warmup < 0 or (args.threads is not None and args.threads < 1):
             raise ConfigError("--members must be >= 2, --repeats >= 1, --warmup >= 0, --threads >= 1")
+        try:
+            partitions = [int(d) for d in args.domains_per_side.split(",") if d] or [None]
+        except ValueError:
+            partitions = [0]
+        if any(d is not None and d < 1 for d in partitions):
+            raise ConfigError(f"--domains-per-side: must list integers >= 1, got {args.domains_per_side!r}")
         if args.threads:
             torch.set_num_threads(args.threads)
-        print(f"aotorch.bench: building and timing {len(telescopes) * len(laws)} configurations "
+        configs = len(telescopes) * sum(len(partitions) if law == "letkf" else 1 for law in laws)
+        print(f"aotorch.bench: building and timing {configs} configurations "
               f"(40 m: about a minute each)", file=sys.stderr, flush=True)
         rows = []
         for t in telescopes:
             for law in laws:
-                rows.append(bench_law(t, law, args.members, args.device, args.dtype, args.solver, args.warmup,
-                                      args.repeats, not args.no_loops))
-                print(f"aotorch.bench: {t} {law} done", file=sys.stderr, flush=True)
+                for d in partitions if law == "letkf" else [None]:
+                    rows.append(bench_law(t, law, args.members, args.device, args.dtype, args.solver, args.warmup,
+                                          args.repeats, not args.no_loops, d))
+                    print(f"aotorch.bench: {t} {law} {d or ''} done", file=sys.stderr, flush=True)
     except ConfigError as err:
         print(f"aotorch.bench: error: {err}", file=sys.stderr)
         return 2

@@ -1,0 +1,35 @@
+"""python -m aotorch.bench: the JSON row of every configuration (the keys issue 11 lists), the LETKF partitions
+option, and its argument errors (one line, exit 2). Tiny sizes, one repeat: a smoke test of the tool, not a
+timing."""
+from __future__ import annotations
+
+import json
+
+from aotorch.bench import main
+
+KEYS = {"step_ms", "analysis_ms", "stages_ms", "gemm_gflops", "floor_ms", "loop_torch_ms", "loop_numpy_ms",
+        "peak_rss_mb", "threads", "solver", "domains", "n_rows", "p_rows", "domains_per_side"}
+
+
+def test_bench_rows_and_partitions(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["--telescope", "8m", "--laws", "etkf,letkf", "--members", "8", "--repeats", "1", "--warmup", "0",
+                 "--threads", "1", "--domains-per-side", "2,3", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["law"], r["domains_per_side"]) for r in rows] == [("etkf", None), ("letkf", 2), ("letkf", 3)]
+    for r in rows:
+        assert KEYS <= set(r), KEYS - set(r)
+        assert r["threads"] == 1 and r["solver"] == "eigh" and r["analysis_ms"] > 0 and r["floor_ms"] > 0
+        assert {"gram", "sqrt", "transform", "draw", "fit"} <= set(r["stages_ms"])
+    etkf, two, three = rows
+    assert etkf["domains"] == 1 and etkf["n_rows"] == 241          # the 8 m telescope's 241 actuators, one domain
+    assert two["domains"] < three["domains"] <= 9 and two["n_rows"] > three["n_rows"]   # more domains, smaller
+    table = capsys.readouterr().out
+    assert table.count("| 8m | letkf |") == 4                      # two rows in each of the two tables
+
+
+def test_bench_argument_errors(capsys):
+    for argv in (["--domains-per-side", "0"], ["--domains-per-side", "x"], ["--laws", "kf"], ["--members", "1"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("aotorch.bench: error: ") and len(err) == 1, err
