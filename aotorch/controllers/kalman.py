@@ -124,17 +124,16 @@ class KalmanFilter(Controller):
         a = self.model.a
         n, p = self.n_act, self.D.shape[0]
 
-        def compute() -> dict:             # K = P D^T (D P D^T + R)^{-1}, float64 [n_act, p]
-            return {"K": augmented_gain(flush_tiny(P), a, self.D, self.r_var)[n:].clone()}    # own storage
+        def compute() -> dict:
+            aK = augmented_gain(flush_tiny(P), a, self.D, self.r_var)[:n]      # a K, K = P D^T (D P D^T + R)^-1
+            # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K], in the step's dtype without subnormals
+            return {"A1H": flush_tiny(torch.cat([a * aK, aK], dim=0).to(dt))}
 
         if n > 1000:                       # D P D^T, a p x p Cholesky and n_act solves: 40 m 3e12 flop
             flop = 2 * n * n * p + 4 * p * p * n + p ** 3 / 3
             compute = announced(f"forming the Kalman gain of {n} actuators from P (about {flop:.1e} flop; cached)",
                                 compute)
-        K = self.plant.cache.get("kfgain", self.cache_key(), compute)[0]["K"]
-        aK = a * K
-        # A1 H = [[a I, 0], [I, 0]] [a K; K] = [a^2 K; a K]
-        A1H = flush_tiny(torch.cat([a * aK, aK], dim=0).to(dev, dt))     # no subnormals in the step
+        A1H = self.plant.cache.get("kfgain", fingerprint(self.cache_key(), str(dt)), compute)[0]["A1H"].to(dev)
         return {"a": a, "P": P.to(dev, dt), "A1H": A1H,
                 "riccati_s": solve_s, "iterations": iterations, "hit": hit}
 
