@@ -227,12 +227,10 @@ def main(argv=None) -> int:
             raise ConfigError(f"--solver: must be one of {', '.join(SOLVERS)}, got {args.solver!r}")
         if args.members < 2 or args.repeats < 1 or args.warmup < 0 or (args.threads is not None and args.threads < 1):
             raise ConfigError("--members must be >= 2, --repeats >= 1, --warmup >= 0, --threads >= 1")
-        try:
-            partitions = [int(d) for d in args.domains_per_side.split(",") if d] or [None]
-        except ValueError:
-            partitions = [0]
-        if any(d is not None and d < 1 for d in partitions):
+        sides = [d.strip() for d in args.domains_per_side.split(",") if d.strip()]
+        if not all(d.isdigit() and int(d) >= 1 for d in sides):
             raise ConfigError(f"--domains-per-side: must list integers >= 1, got {args.domains_per_side!r}")
+        partitions = [int(d) for d in sides] or [None]
         if args.threads:
             torch.set_num_threads(args.threads)
         configs = len(telescopes) * sum(len(partitions) if law == "letkf" else 1 for law in laws)

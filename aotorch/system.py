@@ -101,16 +101,16 @@ class Plant:
         """
         g = self.geometry
         if self.dm_fit == "interpolate":            # float64 M_a^{-1}: 40 m 5 s, cached; cast as dm.fit_matrix does
-            key = fingerprint("fit-interpolate", 1, g, self.dm.coupling)
+            prefix, key = "fiti", fingerprint("fit-interpolate", 1, g, self.dm.coupling)
             compute = lambda: self.dm.fit_matrix(dtype=torch.float64).cpu()     # noqa: E731
-            fit, _ = self.cache.get("fiti", key, compute)
-            return fit.to(self.device, self.dtype)
-        flop = 2 * int(g.pupil.sum()) * g.n_actuators ** 2
-        compute = lambda: self.dm.minimum_variance_fit(self.L0)      # noqa: E731
-        if flop > 1e10:
-            compute = announced(f"computing the minimum-variance DM fit of {g.n_actuators} actuators ({flop:.1e} "
-                                f"flop, about {flop / 3e9:.0f} s on 2 cores; cached)", compute)
-        fit, _ = self.cache.get("fit", self.fit_key(), compute)
+        else:
+            prefix, key = "fit", self.fit_key()
+            flop = 2 * int(g.pupil.sum()) * g.n_actuators ** 2
+            compute = lambda: self.dm.minimum_variance_fit(self.L0)      # noqa: E731
+            if flop > 1e10:
+                compute = announced(f"computing the minimum-variance DM fit of {g.n_actuators} actuators ({flop:.1e}"
+                                    f" flop, about {flop / 3e9:.0f} s on 2 cores; cached)", compute)
+        fit, _ = self.cache.get(prefix, key, compute)
         return fit.to(self.device, self.dtype)
 
 

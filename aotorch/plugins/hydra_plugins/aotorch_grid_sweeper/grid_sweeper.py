@@ -70,13 +70,24 @@ class GridSweeper(BasicSweeper):
                     jobs.append(job)
         return list(self.split_overrides_to_chunks(jobs, max_batch_size))
 
+    def validate_batch_is_legal(self, batch) -> None:
+        """Hydra's check composes every job; :meth:`identity` has composed each one already (in split_arguments,
+        where a job that does not compose stops the sweep before its folder is written), so it runs only where
+        identity could not compose (no config loader)."""
+        if not self._composes():
+            super().validate_batch_is_legal(batch)
+
+    def _composes(self) -> bool:
+        return getattr(getattr(self, "hydra_context", None), "config_loader", None) is not None and \
+            getattr(self, "config", None) is not None
+
     def identity(self, job: List[str]) -> str:
         """What makes a job the experiment it is: its composed config minus ``hydra``, interpolations resolved
         (unresolved where a value reads Hydra's node), as sorted JSON. Without a config loader (the sweeper
         outside a Hydra run), the job's overrides as a key -> value map."""
-        loader = getattr(getattr(self, "hydra_context", None), "config_loader", None)
-        if loader is None or getattr(self, "config", None) is None:
+        if not self._composes():
             return json.dumps(dict(o.split("=", 1) for o in job), sort_keys=True)
+        loader = self.hydra_context.config_loader
         composed = OmegaConf.to_container(loader.load_sweep_config(self.config, list(job)), resolve=False)
         composed.pop("hydra", None)
         try:
