@@ -744,6 +744,11 @@ class FrozenFlowAtmosphere:
         """Number of frames produced since construction or the last :meth:`reset`."""
         return self._k
 
+    @property
+    def layer_profile(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """The configured (speeds, directions_deg, fractions) of the layers (speeds before the wind scale)."""
+        return self.speeds, self.directions_deg, self.fractions
+
     def params(self, k: int) -> dict:
         """Turbulence parameters at frame k: ``dict(r0=r0(k), wind_scale=s(k))``."""
         k = integer("k", k, 0)

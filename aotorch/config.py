@@ -156,6 +156,9 @@ class ProfilerConfig:
     warmup: int = bounded(500, 1, 10**9, doc="estimated: frames before the first estimate reaches the law")
     tolerance: float = bounded(0.02, 0, 10, doc="estimated: relative change of an estimate that is reported")
     lags: Optional[int] = bounded(None, 3, 10_000, doc="estimated: largest slope lag (null: from the layer profile)")
+    layers: bool = described(False, doc="estimated: also each layer's speed, direction and Cn2 fraction (lagged "
+                                        "slope-difference maps, SLODAR-like); they replace the configured layers "
+                                        "of model=frozen_flow")
 
 
 @dataclass

@@ -37,9 +37,10 @@ class RunLogger:
         for name, value in extra.items():
             w.add_scalar(f"controller/{name}", float(value), k_last)
 
-    def profiler(self, k: int, profiler, truth: Mapping[str, float]) -> None:
+    def profiler(self, k: int, profiler, truth: Mapping[str, float], layers=None) -> None:
         """The turbulence parameters in force (truth) next to the profiler's last estimate (the logger may know the
-        truth; the laws may not)."""
+        truth; the laws may not); ``layers`` = the simulated (speeds, directions, fractions), whose speeds times
+        truth["wind_scale"] are logged next to per-layer estimates."""
         w = self.writer
         for name, value in truth.items():
             w.add_scalar(f"turbulence/{name}_true", float(value), k)
@@ -47,6 +48,15 @@ class RunLogger:
         if last:
             for name in ("r0", "wind_scale", "noise_variance"):
                 w.add_scalar(f"turbulence/{name}_estimate", float(last[name]), k)
+            if "layer_speeds" in last and layers is not None:
+                speeds, directions, fractions = layers
+                true = {"speed": [truth.get("wind_scale", 1.0) * v for v in speeds], "direction": directions,
+                        "fraction": fractions}
+                for name in ("speed", "direction", "fraction"):
+                    for layer, value in enumerate(last[f"layer_{name}s"]):
+                        w.add_scalar(f"turbulence/layer{layer}_{name}_estimate", float(value), k)
+                        if layer < len(true[name]):
+                            w.add_scalar(f"turbulence/layer{layer}_{name}_true", float(true[name][layer]), k)
 
     def estimate(self, k: int, error_rms: torch.Tensor) -> None:
         """RMS error (rad, piston removed) of the law's prediction of phi_k at the actuators."""

@@ -34,9 +34,11 @@ import torch
 from .arguments import integer, positive
 from .atmosphere import von_karman_covariance
 from .geometry import Geometry
+from .turbulence_model import layer_change
 from .wfs import FriedModel
 
-__all__ = ["neighbour_differences", "SlopeStatistics", "TurbulenceEstimator", "OracleProfiler", "EstimatedProfiler"]
+__all__ = ["neighbour_differences", "SlopeStatistics", "TurbulenceEstimator", "difference_kernels", "LaggedDifferenceMaps",
+           "LayerVelocityEstimator", "OracleProfiler", "EstimatedProfiler"]
 
 SLOPES, DIFFERENCES = 0, 1           # channel rows of SlopeStatistics.moments()
 DEFAULT_WINDOW = 500                 # frames (1 s at 500 Hz); lambda = 1 - 1 / window
@@ -383,6 +385,276 @@ def _wind_range(wind_range) -> tuple[float, float]:
     return low, high
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# Per-layer wind velocities (SLODAR-like wind profiling with one WFS)
+
+def _difference_taps() -> tuple[list, list]:
+    """The corner taps ((row, col) offset in subapertures, weight) of the two longitudinal difference channels:
+    x-slopes differenced along x (col), y-slopes along y (row), each the difference of two Fried slopes
+    (s_x = (b + e - a - c) / 2, s_y = (c + e - a - b) / 2 on the corners a, b, c, e of :class:`FriedModel`)."""
+    corners = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], float)
+    gx, gy = np.array([-0.5, 0.5, -0.5, 0.5]), np.array([-0.5, -0.5, 0.5, 0.5])
+    x = [(c + (0, 1), w) for c, w in zip(corners, gx)] + [(c, -w) for c, w in zip(corners, gx)]
+    y = [(c + (1, 0), w) for c, w in zip(corners, gy)] + [(c, -w) for c, w in zip(corners, gy)]
+    return x, y
+
+
+def difference_kernels(L0: float, pitch: float, extent: float, step: float = 0.125) -> tuple[np.ndarray, np.ndarray]:
+    r"""K_c(u) (rad^2 at r0 = 1 m) of the two difference channels c on a square grid of separations u (in
+    subapertures, row and col in [-extent, extent], spacing ``step``):
+
+        K_c(u) = sum_{j, j'} t_j t_j' B_1(d |u + o_j' - o_j|),
+
+    (o_j, t_j) the channel's corner taps (:func:`_difference_taps`), d the pitch, B_1 the Von Karman covariance at
+    r0 = 1 m. Returns (u [G], K [2, G, G] as cubic-spline coefficients for ``scipy.ndimage.map_coordinates``
+    with ``prefilter=False``)."""
+    import scipy.ndimage
+    u = np.arange(-extent, extent + step / 2, step)
+    out = []
+    for taps in _difference_taps():
+        weights: dict = {}
+        for oi, ti in taps:
+            for oj, tj in taps:
+                key = (oj[0] - oi[0], oj[1] - oi[1])
+                weights[key] = weights.get(key, 0.0) + ti * tj
+        k = np.zeros((u.size, u.size))
+        for (dr, dc), w in weights.items():
+            if abs(w) > 1e-12:
+                k += w * von_karman_covariance(pitch * np.hypot(u[:, None] + dr, u[None, :] + dc), 1.0, L0)
+        out.append(scipy.ndimage.spline_filter(k, order=3))
+    return u, np.stack(out)
+
+
+class LaggedDifferenceMaps:
+    r"""Spatio-temporal cross-covariance maps of the longitudinal slope differences, with exponential forgetting.
+
+    z_k^c [n, n]: channel c of frame k on the n x n subaperture grid, z^x(r, j) = s_x(r, j+1) - s_x(r, j) and
+    z^y(r, j) = s_y(r+1, j) - s_y(r, j) where both subapertures are valid (mask m_c), 0 elsewhere. For the lags
+    tau in ``lags`` and every offset delta = (row, col) in subapertures:
+
+        S_tau^c(delta) <- lambda S_tau^c(delta) + sum_x z_{k-tau}^c(x) z_k^c(x + delta),
+        C_tau^c(delta)  = S_tau^c(delta) / (N_c(delta) W_k(tau)),     N_c(delta) = sum_x m_c(x) m_c(x + delta),
+
+    W_k(tau) as in :class:`SlopeStatistics`. The sums are kept in Fourier space on the (2n)^2 zero-padded grid
+    (no wrap-around): FFT(S_tau) <- lambda FFT(S_tau) + conj(Z_{k-tau}) Z_k, one real 2-D FFT of [2, 2n, 2n] per
+    frame and a ring of the last max(lags) + 1 transforms; :meth:`maps` inverts them (host sync). Frozen flow at
+    velocity v puts the peak of a layer at delta = v tau dt / d (the phase at x + v tau dt now is the phase at x
+    tau frames ago).
+
+    Parameters
+    ----------
+    geometry : the subaperture grid (``valid_subaps``; slopes ordered x then y, valid subapertures row-major).
+    lags : the lags tau >= 1 (frames).
+    forgetting : lambda in (0, 1].
+    device, dtype : of the slopes fed to :meth:`update`.
+    """
+
+    def __init__(self, geometry: Geometry, lags, forgetting: float, device="cpu", dtype: torch.dtype = torch.float64):
+        self.lags = tuple(integer("lags", t, 1) for t in lags)
+        if not self.lags:
+            raise ValueError("lags must list at least one lag")
+        if not isinstance(forgetting, Real) or isinstance(forgetting, bool) or not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self.forgetting = float(forgetting)
+        self.n = n = geometry.n_subaps
+        self.size = 2 * n
+        self.device, self.dtype = torch.device(device), dtype
+        valid = geometry.valid_subaps
+        mx, my = np.zeros_like(valid), np.zeros_like(valid)
+        mx[:, :-1] = valid[:, :-1] & valid[:, 1:]
+        my[:-1, :] = valid[:-1, :] & valid[1:, :]
+        self._mask = torch.as_tensor(np.stack([mx, my]), device=self.device, dtype=dtype)          # [2, n, n]
+        self._flat = torch.as_tensor(np.flatnonzero(valid.reshape(-1)), device=self.device)
+        self.n_valid = int(valid.sum())
+        complex_dtype = torch.complex128 if dtype == torch.float64 else torch.complex64
+        spectrum = (2, self.size, self.size // 2 + 1)
+        self._ring = torch.zeros((max(self.lags) + 1, *spectrum), device=self.device, dtype=complex_dtype)
+        self._sums = torch.zeros((len(self.lags), *spectrum), device=self.device, dtype=complex_dtype)
+        self._grid = torch.zeros(2, n * n, device=self.device, dtype=dtype)
+        self._z = torch.zeros(2, n, n, device=self.device, dtype=dtype)
+        self._lags = torch.as_tensor(self.lags, device=self.device)
+        m = np.fft.rfft2(np.stack([mx, my]).astype(float), s=(self.size, self.size))
+        self.count = np.rint(np.fft.irfft2(np.conj(m) * m, s=(self.size, self.size)))                # N_c [2, 2n, 2n]
+        self.frames = 0
+
+    def reset(self) -> None:
+        self._ring.zero_()
+        self._sums.zero_()
+        self.frames = 0
+
+    def update(self, y_pol: torch.Tensor) -> None:
+        """Add one frame of slopes y_pol [p] (no host synchronisation)."""
+        n = self.n
+        self._grid[:, self._flat] = y_pol.view(2, self.n_valid)
+        g, z = self._grid.view(2, n, n), self._z
+        torch.sub(g[0, :, 1:], g[0, :, :-1], out=z[0, :, :-1])
+        torch.sub(g[1, 1:, :], g[1, :-1, :], out=z[1, :-1, :])
+        z.mul_(self._mask)
+        spectrum = torch.fft.rfft2(z, s=(self.size, self.size))
+        ring = self._ring.shape[0]
+        slot = self.frames % ring
+        self._ring[slot] = spectrum
+        lagged = self._ring.index_select(0, (slot - self._lags) % ring)
+        self._sums.mul_(self.forgetting).add_(lagged.conj_physical() * spectrum)
+        self.frames += 1
+
+    def weights(self) -> np.ndarray:
+        n = np.clip(self.frames - np.array(self.lags), 0, None).astype(float)
+        lam = self.forgetting
+        return n if lam == 1.0 else -np.expm1(n * math.log(lam)) / (1.0 - lam)
+
+    def maps(self, radius: int) -> tuple[np.ndarray, np.ndarray]:
+        """(C [lags, 2, 2R+1, 2R+1], N [2, 2R+1, 2R+1]): the maps and pair counts at offsets -R..R (row, col),
+        float64 on the host; needs more than max(lags) frames."""
+        if self.frames <= max(self.lags):
+            raise RuntimeError(f"maps need more than {max(self.lags)} frames, got {self.frames}")
+        sums = torch.fft.irfft2(self._sums, s=(self.size, self.size)).to("cpu", torch.float64).numpy()
+        order = np.r_[np.arange(-radius, 0), np.arange(radius + 1)] % self.size
+        sums = sums[:, :, order][:, :, :, order]
+        count = self.count[:, order][:, :, order]
+        return sums / (np.maximum(count, 1.0)[None] * self.weights()[:, None, None, None]), count
+
+
+class LayerVelocityEstimator:
+    r"""Per-layer wind velocities and Cn2 fractions from the lagged difference maps of one WFS (SLODAR-like).
+
+    Frozen flow of independent layers l (velocity v_l, Cn2 weight a_l = f_l r0^(-5/3)) gives the maps of
+    :class:`LaggedDifferenceMaps` as shifted copies of one known kernel (:func:`difference_kernels`):
+
+        C_tau^c(delta) = sum_l a_l K_c(delta - tau s_l) + b_tau^c,     s_l = v_l dt / d  (subapertures per frame),
+
+    (b_tau^c: a constant per map that takes up what the finite pupil and the forgetting leave of the largest
+    scales). The fit minimises sum over lags, channels and offsets with at least a quarter of the pairs of
+    the squared misfit: for given s_l the a_l >= 0 and b are a non-negative least-squares problem (the b by
+    removing the per-map means), the s_l a bounded nonlinear least-squares problem (|tau_max s_l| <= R per
+    component: the peak in the map), started from
+    (i) a greedy matching pursuit over the integer map offsets (each step adds the shift that most reduces the
+    misfit: a CLEAN of the map, which needs no prior) and (ii) the configured profile at the scalar wind scale;
+    the better fit wins. Differencing the slopes suppresses the slowly renewed large scales, so each layer is a
+    peak about one subaperture wide.
+
+    The lags are tau_max = round(3 d / (v_max dt)) (the fastest configured layer moves 3 subapertures) and
+    tau_max / 2 (rounded up), the map radius R = min(7, n - 2) subapertures.
+
+    Parameters
+    ----------
+    geometry, L0, dt : the system geometry, the outer scale (m), the frame period (s).
+    speeds, directions_deg, fractions : the configured layers (the number of layers fitted and start (ii)).
+    forgetting : lambda of the maps.
+    device, dtype : of the slopes.
+    """
+
+    def __init__(self, geometry: Geometry, L0: float, speeds, directions_deg, fractions, dt: float,
+                 forgetting: float, device="cpu", dtype: torch.dtype = torch.float64):
+        self.speeds, self.directions_deg, self.fractions = _layers(speeds, directions_deg, fractions)
+        self.dt, self.pitch = positive("dt", dt), geometry.pitch
+        v_max = max(self.speeds)
+        if v_max == 0:
+            raise ValueError("speeds: a static profile (all speeds 0) has no wind to profile")
+        if geometry.n_subaps < 6:
+            raise ValueError(f"per-layer velocities need at least 6 subapertures across, got {geometry.n_subaps}")
+        tau = max(2, round(3 * self.pitch / (v_max * self.dt)))
+        self.lags = ((tau + 1) // 2, tau)
+        self.radius = min(7, geometry.n_subaps - 2)
+        self.maps = LaggedDifferenceMaps(geometry, self.lags, forgetting, device, dtype)
+        self._u, self._kernels = difference_kernels(L0, self.pitch, 2 * self.radius + 2)
+        self._bound = self.radius / tau                                          # subapertures per frame
+        grid = np.arange(-self.radius, self.radius + 1)
+        self._dr, self._dc = np.meshgrid(grid, grid, indexing="ij")
+        self.min_pairs = 0.25 * self.maps.count.max(axis=(1, 2))                  # per channel
+        self.last = None
+
+    def reset(self) -> None:
+        self.maps.reset()
+        self.last = None
+
+    def update(self, y_pol: torch.Tensor) -> None:
+        self.maps.update(y_pol)
+
+    def _columns(self, shifts: np.ndarray, cells) -> np.ndarray:
+        """[cells, L]: the map model sum over (lag, channel, offset) of K_c(delta - tau s_l) for shifts [L, 2]
+        (row, col; subapertures per frame), each map's mean removed; rows ordered (lag, channel, offset)."""
+        import scipy.ndimage
+        step, origin = self._u[1] - self._u[0], self._u[0]
+        shifts = np.atleast_2d(shifts)
+        tau = np.asarray(self.lags, dtype=float)
+        blocks = [[None, None] for _ in self.lags]
+        for c in range(2):
+            keep = cells[c]
+            rows = self._dr[keep][None, None, :] - tau[:, None, None] * shifts[None, :, 0, None]  # [lags, L, cells_c]
+            cols = self._dc[keep][None, None, :] - tau[:, None, None] * shifts[None, :, 1, None]
+            k = scipy.ndimage.map_coordinates(self._kernels[c], np.stack([(rows - origin) / step,
+                                                                          (cols - origin) / step]),
+                                              order=3, prefilter=False, mode="nearest")
+            k -= k.mean(axis=2, keepdims=True)
+            for i in range(len(self.lags)):
+                blocks[i][c] = k[i]                                                        # [L, cells_c]
+        return np.concatenate([b for lag in blocks for b in lag], axis=1).T
+
+    def estimate(self, wind_scale: float = 1.0) -> dict:
+        """The layers from the frames since the last reset (host sync; needs more than tau_max frames).
+
+        Returns dict(speeds (m/s), directions (deg from +x), fractions (sum 1), misfit (relative residual norm)),
+        each layer's entries in the order of the configured layers they are closest to (an assignment on the
+        velocities at ``wind_scale``)."""
+        import scipy.optimize
+        maps, count = self.maps.maps(self.radius)
+        cells = count >= self.min_pairs[:, None, None]
+        data = np.concatenate([(m[cells[c]] - m[cells[c]].mean()) for lag in maps for c, m in enumerate(lag)])
+        n_layers = len(self.speeds)
+        prior = wind_scale * np.array([[v * math.sin(math.radians(t)), v * math.cos(math.radians(t))]
+                                       for v, t in zip(self.speeds, self.directions_deg)]) * self.dt / self.pitch
+
+        def fit(x0):
+            def residual(x):
+                cols = self._columns(x.reshape(-1, 2), cells)
+                a, _ = scipy.optimize.nnls(cols, data)
+                return cols @ a - data
+            bound = 0.999 * self._bound
+            return scipy.optimize.least_squares(residual, np.clip(np.ravel(x0), -bound, bound),
+                                                bounds=(-self._bound, self._bound), x_scale=0.01, diff_step=1e-3)
+
+        # (i) stagewise pursuit: add the best integer-offset layer to those fitted so far, refit them all
+        tau = self.lags[-1]
+        candidates = np.stack([self._dr.ravel(), self._dc.ravel()], axis=1) / tau
+        candidate_columns = self._columns(candidates, cells)
+        pursuit = np.zeros((0, 2))
+        for _ in range(n_layers):
+            peak = self._next_peak(data, cells, pursuit, candidates, candidate_columns)
+            pursuit = fit(np.vstack([pursuit, peak])).x.reshape(-1, 2)
+        best = fit(pursuit)
+        for x0 in [prior] + ([self.last] if self.last is not None else []):
+            candidate = fit(x0)
+            if candidate.cost < best.cost:
+                best = candidate
+        shifts = best.x.reshape(-1, 2)
+        a, _ = scipy.optimize.nnls(self._columns(shifts, cells), data)
+        self.last = shifts
+        # the configured layer each estimate stands for
+        rows, cols = scipy.optimize.linear_sum_assignment(
+            np.linalg.norm(shifts[:, None, :] - prior[None, :, :], axis=2))
+        order = rows[np.argsort(cols)]
+        v = shifts[order] * self.pitch / self.dt                                  # (vy, vx) m/s
+        total = a.sum()
+        return dict(speeds=[float(s) for s in np.hypot(v[:, 0], v[:, 1])],
+                    directions=[float(t) for t in np.degrees(np.arctan2(v[:, 0], v[:, 1]))],
+                    fractions=[float(f) for f in (a[order] / total if total > 0 else np.zeros(n_layers))],
+                    misfit=float(np.sqrt(2 * best.cost) / max(np.linalg.norm(data), np.finfo(float).tiny)))
+
+    def _next_peak(self, data: np.ndarray, cells, shifts: np.ndarray, candidates: np.ndarray,
+                   cols: np.ndarray) -> np.ndarray:
+        """The candidate shift (an integer map offset / tau_max) [1, 2] whose kernel (column of ``cols`` [cells, K])
+        most reduces the least-squares misfit left by the layers at ``shifts`` [k, 2] (positive amplitude
+        only): one step of a CLEAN."""
+        r, c = data, cols
+        if len(shifts):
+            basis, _ = np.linalg.qr(self._columns(shifts, cells))
+            r, c = data - basis @ (basis.T @ data), cols - basis @ (basis.T @ cols)
+        norm = np.einsum("ij,ij->j", c, c)
+        proj = c.T @ r
+        gain = np.where((proj > 0) & (norm > 1e-12 * norm.max()), proj ** 2 / np.maximum(norm, 1e-300), -np.inf)
+        return candidates[int(np.argmax(gain))][None, :]
+
 class OracleProfiler:
     """The comparison baseline: the true turbulence parameters of the simulator (r0, wind scale, WFS noise
     variance at each frame), read from the atmosphere's schedule. The only profiler that sees the atmosphere;
@@ -422,59 +694,93 @@ class OracleProfiler:
 
 class EstimatedProfiler:
     """Online turbulence identification from what a real system has: y_pol_k = y_k + M_int u_{k-2} (formed here
-    from the slopes, the delayed command and the known plant), a :class:`TurbulenceEstimator`, and a rate limit.
+    from the slopes, the delayed command and the known plant), a :class:`TurbulenceEstimator`, optionally a
+    :class:`LayerVelocityEstimator`, and a rate limit.
 
-    Every ``interval`` frames after ``warmup`` frames it estimates (r0, wind scale, noise variance) and reports
-    them to the law when one moved by more than ``tolerance`` (relative) from what it last reported, so that the
-    noise of the estimate does not make a KF re-solve every time.
+    Every ``interval`` frames after ``warmup`` frames it estimates (r0, wind scale, noise variance and, with
+    ``layers``, each layer's speed, direction and Cn2 fraction) and reports them to the law when one moved by
+    more than ``tolerance`` from what it last reported (relative; for the layers
+    :func:`aotorch.turbulence_model.layer_change`), so that the noise of the estimate does not
+    make a KF re-solve every time.
 
     Parameters
     ----------
     plant : the known plant (geometry, Fried model, DM, WFS model); never the atmosphere.
     prior : the configured turbulence (aotorch.turbulence_model.TurbulencePrior): L0 and the layer profile the
         estimator scales, and the values reported before the first estimate.
-    window, lags : of the TurbulenceEstimator (frames).
+    window, lags : of the TurbulenceEstimator (frames); the window is also the layer maps' forgetting time.
     interval, warmup : frames between estimates, frames before the first one.
     tolerance : relative change that is reported.
+    layers : also estimate the per-layer velocities (reported as ``params["layers"]``).
     """
 
     name = "estimated"
     NOISE_FLOOR = 1e-6           # rad^2: an estimated noise of 0 would make R singular
 
     def __init__(self, plant, prior, window: float, interval: int, warmup: int, tolerance: float,
-                 lags: int | None = None):
+                 lags: int | None = None, layers: bool = False):
         self.plant, self.prior = plant, prior
         self.interval, self.warmup = integer("interval", interval, 1), integer("warmup", warmup, 1)
         if not isinstance(tolerance, Real) or not 0 <= tolerance < math.inf:
             raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
+        if not isinstance(layers, bool):
+            raise ValueError(f"layers must be true or false, got {layers!r}")
         self.tolerance = float(tolerance)
         self.estimator = TurbulenceEstimator(plant.geometry, plant.fried, prior.L0, prior.speeds, prior.directions,
                                              prior.fractions, prior.dt, window=window, lags=lags)
         self.warmup = max(self.warmup, self.estimator.lags + 2)
+        self.layers = None
+        if layers:
+            self.layers = LayerVelocityEstimator(plant.geometry, prior.L0, prior.speeds, prior.directions,
+                                                 prior.fractions, prior.dt, self.estimator.statistics.forgetting,
+                                                 plant.fried.device, plant.fried.dtype)
+            self.warmup = max(self.warmup, self.layers.lags[-1] + 2)
         self.reset()
 
     def reset(self) -> None:
         self.estimator.reset()
+        if self.layers is not None:
+            self.layers.reset()
         self.sent = dict(r0=self.prior.r0, wind_scale=1.0, noise_variance=self.plant.noise_variance)
+        if self.layers is not None:
+            self.sent["layers"] = tuple(zip(self.prior.speeds, self.prior.directions, self.prior.fractions))
         self.last, self.history, self.updates = None, [], 0
 
     def observe(self, k: int, y: torch.Tensor, u_delayed: torch.Tensor) -> dict | None:
         """Add frame k's POL slopes; every ``interval`` frames (one host sync) the estimate, reported when it moved."""
-        self.estimator.update(y + self.plant.dm_slopes(u_delayed))
+        y_pol = y + self.plant.dm_slopes(u_delayed)
+        self.estimator.update(y_pol)
+        if self.layers is not None:
+            self.layers.update(y_pol)
         if k + 1 < self.warmup or (k + 1) % self.interval:
             return None
         est = self.estimator.estimate()
-        self.last = est
-        self.history.append({"frame": k, **{key: est[key] for key in ("r0", "wind_scale", "noise_variance")}})
         params = dict(r0=est["r0"], wind_scale=est["wind_scale"],
                       noise_variance=max(est["noise_variance"], self.NOISE_FLOOR))
-        if all(abs(params[key] / self.sent[key] - 1) <= self.tolerance for key in params):
+        entry = {"frame": k, **{key: est[key] for key in ("r0", "wind_scale", "noise_variance")}}
+        moved = any(abs(params[key] / self.sent[key] - 1) > self.tolerance for key in params)
+        if self.layers is not None:
+            lay = self.layers.estimate(est["wind_scale"])
+            est.update(layer_speeds=lay["speeds"], layer_directions=lay["directions"],
+                       layer_fractions=lay["fractions"], layer_misfit=lay["misfit"])
+            entry.update({key: est[key] for key in ("layer_speeds", "layer_directions", "layer_fractions")})
+            params["layers"] = tuple(zip(lay["speeds"], lay["directions"], lay["fractions"]))
+            moved = moved or layer_change(params["layers"], self.sent["layers"]) > self.tolerance
+        self.last = est
+        self.history.append(entry)
+        if not moved:
             return None
         self.sent, self.updates = params, self.updates + 1
         return params
 
     def summary(self) -> dict:
         last = self.last or {}
-        return {"profiler": self.name, "profiler_updates": self.updates, "r0_estimate": last.get("r0"),
-                "wind_scale_estimate": last.get("wind_scale"), "noise_variance_estimate": last.get("noise_variance"),
-                "profiler_history": self.history}
+        out = {"profiler": self.name, "profiler_updates": self.updates, "r0_estimate": last.get("r0"),
+               "wind_scale_estimate": last.get("wind_scale"), "noise_variance_estimate": last.get("noise_variance"),
+               "profiler_history": self.history}
+        if self.layers is not None:
+            out.update(layer_speeds_estimate=last.get("layer_speeds"),
+                       layer_directions_estimate=last.get("layer_directions"),
+                       layer_fractions_estimate=last.get("layer_fractions"))
+        return out
+

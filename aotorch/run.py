@@ -102,7 +102,7 @@ def build_profiler(run: RunConfig, system: System):
         return OracleProfiler(system.atmosphere, noise_schedule(run), run.wfs.noise_variance)
     with arguments_of("profiler", p):
         return EstimatedProfiler(system.plant, run.atmosphere.prior(), p.window, p.interval, p.warmup, p.tolerance,
-                                 p.lags)
+                                 p.lags, p.layers)
 
 
 class Built(NamedTuple):

@@ -18,6 +18,7 @@ Kalman-type law, so a loss against the KF measures the ensemble approximation al
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Mapping
@@ -124,9 +125,10 @@ class TurbulenceModel:
         self.device, self.dtype, self.method = device, dtype, method
         self.sigma = CirculantSampler(geometry, von_karman_fn(prior.r0, prior.L0), prior.L0, device, dtype, method)
         self.a, self.scale, self.wind_scale = self.a0, 1.0, 1.0
+        self.layers = None           # (speeds, directions, fractions) in force when a profiler gave them
         self.driving = self.driving0 = self._driving_sampler(1.0)
 
-    def _driving_sampler(self, wind_scale: float) -> CirculantSampler:
+    def _driving_sampler(self, wind_scale: float, layers=None) -> CirculantSampler:
         raise NotImplementedError
 
     @property
@@ -143,14 +145,21 @@ class TurbulenceModel:
         raise NotImplementedError
 
     def state(self) -> ModelState:
-        """The model in force, as a hashable description (for caches)."""
-        return ModelState(self.kind, self.a0, self.horizon, self.prior, self.sigma.T, self.a, self.scale,
+        """The model in force, as a hashable description (for caches). With estimated layers in force (frozen
+        flow) the prior's speeds, directions and fractions are replaced by them (and w = 1), so a model of the
+        configured layers keeps its key."""
+        prior = self.prior
+        if self.layers is not None:
+            speeds, directions, fractions = self.layers
+            prior = dataclasses.replace(prior, speeds=speeds, directions=directions, fractions=fractions)
+        return ModelState(self.kind, self.a0, self.horizon, prior, self.sigma.T, self.a, self.scale,
                           self.wind_scale)
 
     def reset(self) -> bool:
         """Back to the model of the configured (initial) turbulence; True when that changed (a, Q)."""
-        changed = (self.a, self.scale, self.wind_scale) != (self.a0, 1.0, 1.0)
+        changed = (self.a, self.scale, self.wind_scale) != (self.a0, 1.0, 1.0) or self.layers is not None
         self.a, self.scale, self.wind_scale, self.driving = self.a0, 1.0, 1.0, self.driving0
+        self.layers = None
         return changed
 
     def driving_covariance(self) -> torch.Tensor:
@@ -181,11 +190,12 @@ class TurbulenceModel:
 
 class AR1Model(TurbulenceModel):
     """The paper's AR1 law: Q = (1 - a^2) s Sigma_phi; a wind scale w maps a -> a0^w (a = exp(-v dt / l) for a
-    frozen-flow decorrelation length l)."""
+    frozen-flow decorrelation length l). Per-layer velocities (``params["layers"]``) have no place in it: it
+    follows the wind scale alone."""
 
     kind = "ar1"
 
-    def _driving_sampler(self, wind_scale: float) -> CirculantSampler:
+    def _driving_sampler(self, wind_scale: float, layers=None) -> CirculantSampler:
         return self.sigma
 
     @property
@@ -209,7 +219,10 @@ class AR1Model(TurbulenceModel):
 class FrozenFlowModel(TurbulenceModel):
     """Q = s Q_N (:func:`frozen_flow_increment_fn`, N = ``horizon`` frames, the prior's layer velocities times the
     wind scale w); a = a0 is kept (it only damps the random walk). Q follows the wind in steps of ``WIND_STEP``
-    (relative), so a ramp rebuilds the sampler about 40 times, not once per frame.
+    (relative), so a ramp rebuilds the sampler about 40 times, not once per frame. Estimated layers
+    (``params["layers"]``: (speed, direction, fraction) per layer, from ``profiler.layers=true``) replace the
+    prior's speeds, directions and fractions in Q_N (with w = 1); they move the model when
+    :meth:`layer_change` exceeds ``WIND_STEP``.
 
     .. note:: The model knows the layers' velocities as it knows r0 and L0 (from the prior or a profiler); it
        is a random walk, not a predictor of the flow (a shift operator in A1 would be)."""
@@ -222,10 +235,10 @@ class FrozenFlowModel(TurbulenceModel):
             raise ValueError("prior: frozen_flow needs a moving layer (a static atmosphere has Q = 0)")
         super().__init__(geometry, prior, a, horizon, device, dtype, method)
 
-    def _driving_sampler(self, wind_scale: float) -> CirculantSampler:
+    def _driving_sampler(self, wind_scale: float, layers=None) -> CirculantSampler:
         p = self.prior
-        fn = frozen_flow_increment_fn(p.r0, p.L0, p.speeds, p.directions, p.fractions, p.dt, self.horizon,
-                                      wind_scale)
+        speeds, directions, fractions = layers if layers is not None else (p.speeds, p.directions, p.fractions)
+        fn = frozen_flow_increment_fn(p.r0, p.L0, speeds, directions, fractions, p.dt, self.horizon, wind_scale)
         return CirculantSampler(self.geometry, fn, p.L0, self.device, self.dtype, self.method)
 
     @property
@@ -239,13 +252,67 @@ class FrozenFlowModel(TurbulenceModel):
     def rate_change(self, a, w):
         return w / self.wind_scale
 
+    def _profile(self):
+        """(speeds, directions, fractions) in force: the estimated layers, or the prior's at the wind scale."""
+        if self.layers is not None:
+            return self.layers
+        p = self.prior
+        return tuple(self.wind_scale * v for v in p.speeds), p.directions, p.fractions
+
+    def layer_change(self, layers) -> float:
+        """:func:`layer_change` of ``layers`` ((speed, direction, fraction), ...) from the profile in force."""
+        return layer_change(layers, tuple(zip(*self._profile())))
+
+    def moved(self, params, tolerance):
+        if params.get("layers") is None:
+            return super().moved(params, tolerance)
+        a, scale, w = self.target(params)
+        return abs(scale / self.scale - 1) > tolerance or self.layer_change(params["layers"]) > tolerance
+
     def update(self, params):
         a, scale, w = self.target(params)
-        if w == 1.0:
+        layers = params.get("layers")
+        if layers is not None:
+            # the estimated layers replace the prior's (w = 1 relative to them); rebuilt in WIND_STEP steps
+            if self.layers is None or self.layer_change(layers) > self.WIND_STEP:
+                self.layers = _columns(layers)
+                self.driving, self.wind_scale = self._driving_sampler(1.0, self.layers), 1.0
+        elif self.layers is not None or (w != 1.0 and abs(w / self.wind_scale - 1) > self.WIND_STEP):
+            self.layers = None
+            self.driving, self.wind_scale = (self.driving0, 1.0) if w == 1.0 else (self._driving_sampler(w), w)
+        elif w == 1.0:
             self.driving, self.wind_scale = self.driving0, 1.0
-        elif abs(w / self.wind_scale - 1) > self.WIND_STEP:
-            self.driving, self.wind_scale = self._driving_sampler(w), w
         self.a, self.scale = a, scale
+
+
+def layer_change(layers, reference) -> float:
+    r"""How far the layer profile ``layers`` is from ``reference`` (both ((speed m/s, direction deg, fraction),
+    ...)): max_l |v_l - v'_l| / v_bar' over the velocity vectors, v_bar' = (sum_l f'_l |v'_l|^(5/3))^(3/5) of
+    the reference, or max_l |f_l - f'_l|, whichever is larger; inf for profiles of different lengths."""
+    layers, reference = [tuple(map(float, x)) for x in layers], [tuple(map(float, x)) for x in reference]
+    if len(layers) != len(reference) or not layers:
+        return math.inf
+    v_bar = sum(f * s ** (5.0 / 3.0) for s, _, f in reference) ** 0.6
+
+    def velocity(s, d):
+        return s * math.cos(math.radians(d)), s * math.sin(math.radians(d))
+
+    dv = max(math.dist(velocity(s, d), velocity(s0, d0)) for (s, d, _), (s0, d0, _) in zip(layers, reference))
+    return max(dv / max(v_bar, 1e-12), max(abs(f - f0) for (_, _, f), (_, _, f0) in zip(layers, reference)))
+
+
+def _columns(layers) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """((speed, direction, fraction), ...) -> (speeds, directions, fractions), checked."""
+    try:
+        rows = [tuple(float(v) for v in layer) for layer in layers]
+    except (TypeError, ValueError):
+        raise ValueError(f"layers must be (speed, direction, fraction) triples, got {layers!r}") from None
+    if not rows or any(len(r) != 3 for r in rows):
+        raise ValueError(f"layers must be a non-empty sequence of (speed, direction, fraction), got {layers!r}")
+    if any(not (math.isfinite(s) and s >= 0 and math.isfinite(d) and math.isfinite(f) and f >= 0)
+           for s, d, f in rows):
+        raise ValueError(f"layers need finite speeds >= 0, directions and fractions >= 0, got {layers!r}")
+    return tuple(zip(*rows))
 
 
 MODELS: dict[str, type[TurbulenceModel]] = {"ar1": AR1Model, "frozen_flow": FrozenFlowModel}

@@ -266,3 +266,50 @@ def test_reset_restores_the_configured_model(tmp_path):
     etkf.reset()
     assert etkf.model.wind_scale == 1.0 and etkf.model.scale == 1.0
     torch.testing.assert_close(etkf.model.driving_covariance(), Q0, rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------- estimated layers (profiler.layers=true)
+
+
+def test_layer_change_is_the_largest_velocity_or_fraction_step():
+    from aotorch.turbulence_model import layer_change
+    ref = ((10.0, 0.0, 0.5), (10.0, 90.0, 0.5))
+    assert layer_change(ref, ref) == 0
+    # a quarter turn of layer 0: |dv| = sqrt(2) 10 m/s against v_bar = 10 m/s
+    assert layer_change(((10.0, 90.0, 0.5), (10.0, 90.0, 0.5)), ref) == pytest.approx(math.sqrt(2))
+    assert layer_change(((10.0, 0.0, 0.3), (10.0, 90.0, 0.7)), ref) == pytest.approx(0.2)
+    assert layer_change(ref[:1], ref) == math.inf
+
+
+def test_kf_retune_follows_estimated_layers(tmp_path):
+    """Layers turned by 30 deg and re-weighted re-solve once, for the gain of a KF configured with them; the
+    configured layers themselves move nothing; the model's cache state names them and reset restores it."""
+    _, kf = _law(tmp_path, "kf", "controller.mode=retune")
+    state0, before = kf.model.state(), kf.A1H.clone()
+    kf.turbulence_changed({"r0": R0, "wind_scale": 1.0, "layers": tuple(zip(SPEEDS, DIRECTIONS, FRACTIONS))})
+    assert kf.summary()["retunes"] == 0 and kf.model.state() == state0
+    turned, fractions = [d + 30.0 for d in DIRECTIONS], (0.4, 0.3, 0.3)
+    kf.turbulence_changed({"r0": R0, "wind_scale": 1.3, "layers": tuple(zip(SPEEDS, turned, fractions))})
+    assert kf.summary()["retunes"] == 1
+    assert kf.model.state().prior.directions == tuple(turned) and kf.model.state().wind_scale == 1.0
+    _, direct = _law(tmp_path, "kf", f"atmosphere.directions=[{', '.join(map(str, turned))}]",
+                     f"atmosphere.fractions=[{', '.join(map(str, fractions))}]")
+    assert float((kf.A1H - direct.A1H).abs().max() / direct.A1H.abs().max()) < 1e-8
+    kf.reset()
+    assert kf.model.state() == state0
+    torch.testing.assert_close(kf.A1H, before, rtol=1e-12, atol=0)
+
+
+def test_ensemble_driving_noise_follows_estimated_layers_and_ar1_ignores_them(tmp_path):
+    turned = [d + 30.0 for d in DIRECTIONS]
+    layers = tuple(zip(SPEEDS, turned, FRACTIONS))
+    _, etkf = _law(tmp_path, "etkf")
+    etkf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5, "layers": layers})      # the layers win over w
+    _, direct = _law(tmp_path, "etkf", f"atmosphere.directions=[{', '.join(map(str, turned))}]", "atmosphere.r0=0.35")
+    torch.testing.assert_close(etkf.model.driving_covariance(), direct.model.driving_covariance(),
+                               rtol=1e-10, atol=0)
+    _, ar1 = _law(tmp_path, "etkf", "model=ar1")
+    _, ar1_w = _law(tmp_path, "etkf", "model=ar1")
+    ar1.turbulence_changed({"r0": R0, "wind_scale": 1.5, "layers": layers})
+    ar1_w.turbulence_changed({"r0": R0, "wind_scale": 1.5})
+    assert ar1.model.a == ar1_w.model.a and ar1.model.layers is None

@@ -13,7 +13,8 @@ import torch
 
 from aotorch.atmosphere import FrozenFlowAtmosphere, von_karman_covariance
 from aotorch.geometry import build_geometry
-from aotorch.profiler import DIFFERENCES, SLOPES, SlopeStatistics, TurbulenceEstimator, neighbour_differences
+from aotorch.profiler import (DIFFERENCES, SLOPES, LaggedDifferenceMaps, LayerVelocityEstimator, SlopeStatistics,
+                              TurbulenceEstimator, difference_kernels, neighbour_differences)
 from aotorch.wfs import FriedModel, ShackHartmann
 
 R0, L0, DT = 0.525, 25.0, 0.002
@@ -277,6 +278,115 @@ def test_update_does_not_synchronise_on_cuda(geometry, clean):
         assert e_gpu[key] == pytest.approx(e_cpu[key], rel=1e-7)
 
 
+# ---------------------------------------------------------------- per-layer velocities (SLODAR-like)
+
+
+def layer_estimator(geometry, directions=DIRECTIONS, forgetting=1.0) -> LayerVelocityEstimator:
+    return LayerVelocityEstimator(geometry, L0, SPEEDS, directions, FRACTIONS, DT, forgetting)
+
+
+def layer_errors(est: LayerVelocityEstimator, slopes: torch.Tensor, wind_scale: float = 1.0) -> np.ndarray:
+    """[layers, 3]: (relative speed error, direction error in deg, fraction error) of each true layer against the
+    estimate nearest to it in velocity (an assignment), so a wrong prior's order does not matter."""
+    from scipy.optimize import linear_sum_assignment
+    est.reset()
+    for y in slopes:
+        est.update(y)
+    e = est.estimate(wind_scale)
+    true_v = np.array([[wind_scale * v * math.cos(math.radians(t)), wind_scale * v * math.sin(math.radians(t))]
+                       for v, t in zip(SPEEDS, DIRECTIONS)])
+    est_v = np.array([[v * math.cos(math.radians(t)), v * math.sin(math.radians(t))]
+                      for v, t in zip(e["speeds"], e["directions"])])
+    rows, cols = linear_sum_assignment(np.linalg.norm(true_v[:, None] - est_v[None], axis=2))
+    out = []
+    for i, j in zip(rows, cols):
+        turn = (e["directions"][j] - DIRECTIONS[i] + 180.0) % 360.0 - 180.0
+        out.append([e["speeds"][j] / (wind_scale * SPEEDS[i]) - 1, turn, e["fractions"][j] - FRACTIONS[i]])
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def layer_acceptance(geometry, clean):
+    """[5 seeds, 3 layers, 3] errors at 8 m, noise 0.1, after 500 frames, the configured profile as the prior."""
+    est = layer_estimator(geometry)
+    return np.stack([layer_errors(est, with_noise(slopes, 0.1, seed)) for seed, slopes in clean.items()])
+
+
+def test_layer_velocities_within_10_percent_and_10_degrees_after_500_frames(layer_acceptance):
+    """Every layer of every seed (fractions 0.5 / 0.17 / 0.33 at 7.5 / 12.5 / 15 m/s): speed within 10 %,
+    direction within 10 deg (measured: worst 6.2 % and 5.8 deg, the weak 12.5 m/s layer); Cn2 fractions within
+    0.15."""
+    assert np.all(np.abs(layer_acceptance[..., 0]) < 0.10), layer_acceptance[..., 0]
+    assert np.all(np.abs(layer_acceptance[..., 1]) < 10.0), layer_acceptance[..., 1]
+    assert np.all(np.abs(layer_acceptance[..., 2]) < 0.15), layer_acceptance[..., 2]
+
+
+def test_layers_follow_the_data_not_a_wrong_prior(geometry, clean):
+    """The prior's directions 60 deg off (and 1.5x wind in the data): the greedy CLEAN start needs no prior, so
+    the fit lands on the true layers (within 10 % / 10 deg) in at least 4 of 5 seeds (measured at 1x wind: seed 3
+    loses the weak layer to a spurious one)."""
+    est = layer_estimator(geometry, directions=[d + 60.0 for d in DIRECTIONS])
+    good = [np.all(np.abs(err[:, 0]) < 0.10) and np.all(np.abs(err[:, 1]) < 10.0)
+            for err in (layer_errors(est, with_noise(s, 0.1, seed)) for seed, s in clean.items())]
+    assert sum(good) >= 4, good
+    fast = layer_estimator(geometry)                        # the wind 1.5x the prior: one seed
+    err = layer_errors(fast, with_noise(open_loop_slopes(geometry, wind_scale=1.5, seed=0), 0.1, 0), 1.5)
+    assert np.all(np.abs(err[:, 0]) < 0.10) and np.all(np.abs(err[:, 1]) < 10.0), err
+
+
+def test_difference_kernel_is_the_von_karman_covariance_of_the_difference_rows(geometry):
+    """K_c(delta) at integer offsets against t_i^T Sigma_phi t_j of two difference rows built from the dense
+    Fried matrix D and B(|x_a - x_b|) between the actuators (r0 = 1 m), for a few pairs."""
+    u, coefficients = difference_kernels(L0, geometry.pitch, 6.0)
+    import scipy.ndimage
+    D = FriedModel(geometry).dense().numpy()
+    xy = geometry.actuator_xy
+    sigma = von_karman_covariance(np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)), 1.0, L0)
+    index = -np.ones(geometry.valid_subaps.shape, dtype=int)
+    index[geometry.valid_subaps] = np.arange(geometry.n_valid_subaps)
+    n_sub = geometry.n_valid_subaps
+    step = u[1] - u[0]
+    for c, along in ((0, (0, 1)), (1, (1, 0))):
+        def row(r, col):                                     # difference row of channel c at subaperture (r, col)
+            a, b = index[r, col], index[r + along[0], col + along[1]]
+            assert a >= 0 and b >= 0
+            return D[b + c * n_sub] - D[a + c * n_sub]
+        for (r1, c1), (dr, dc) in [((7, 7), (0, 0)), ((7, 7), (0, 2)), ((6, 5), (1, -1)), ((5, 7), (3, 1))]:
+            t1, t2 = row(r1, c1), row(r1 + dr, c1 + dc)
+            exact = t1 @ sigma @ t2
+            k = scipy.ndimage.map_coordinates(coefficients[c], [[(dr - u[0]) / step], [(dc - u[0]) / step]],
+                                              order=3, prefilter=False)[0]
+            assert k == pytest.approx(exact, rel=1e-6, abs=1e-9 * abs(t1 @ sigma @ t1))
+
+
+def test_lagged_difference_maps_are_the_forgotten_lagged_cross_sums(geometry):
+    """The FFT maps against a direct sum over x of z_{k-tau}(x) z_k(x + delta) with forgetting, on random
+    slopes."""
+    lags, lam, frames, R = (1, 3), 0.9, 12, 3
+    maps = LaggedDifferenceMaps(geometry, lags, lam)
+    y = torch.randn(frames, geometry.n_slopes, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    for yk in y:
+        maps.update(yk)
+    got, count = maps.maps(R)
+    n, valid = geometry.n_subaps, geometry.valid_subaps
+    grids = np.zeros((frames, 2, n, n))
+    grids[:, :, valid] = y.numpy().reshape(frames, 2, -1)
+    z = np.zeros_like(grids)
+    z[:, 0, :, :-1] = (grids[:, 0, :, 1:] - grids[:, 0, :, :-1]) * (valid[:, 1:] & valid[:, :-1])
+    z[:, 1, :-1, :] = (grids[:, 1, 1:, :] - grids[:, 1, :-1, :]) * (valid[1:, :] & valid[:-1, :])
+    pad = np.zeros((frames, 2, n + 2 * R, n + 2 * R))
+    pad[:, :, R:R + n, R:R + n] = z
+    for i, tau in enumerate(lags):
+        weights = np.array([lam ** (frames - 1 - k) for k in range(tau, frames)])
+        for c in range(2):
+            for a in range(-R, R + 1):
+                for b in range(-R, R + 1):
+                    direct = sum(w * (z[k - tau, c] * pad[k, c, R + a:R + a + n, R + b:R + b + n]).sum()
+                                 for w, k in zip(weights, range(tau, frames)))
+                    expect = direct / (max(count[c, a + R, b + R], 1) * weights.sum())
+                    assert got[i, c, a + R, b + R] == pytest.approx(expect, rel=1e-9, abs=1e-12)
+
+
 # ---------------------------------------------------------------- measurements (python -m tests.test_profiler ...)
 
 
@@ -362,6 +472,24 @@ if __name__ == "__main__":
                           checkpoints)
     elif what == "window":
         tracking(build_geometry(8.0, 16, 10, 0.5), (250, 500, 1000, 2000, math.inf))
+    elif what == "layers":                # per-layer velocities: 8 m at three noise levels and 16 m, noise 0.1
+        from time import perf_counter
+        for diameter, noise_levels, seeds in ((8.0, (0.01, 0.1, 1.0), SEEDS), (16.0, (0.1,), (0, 1, 2))):
+            g = build_geometry(diameter, int(2 * diameter), 10, 0.5)
+            est = layer_estimator(g)
+            for frames in (500, 2000):
+                slopes = {seed: open_loop_slopes(g, frames=frames, seed=seed) for seed in seeds}
+                for noise in noise_levels:
+                    t0 = perf_counter()
+                    err = np.stack([layer_errors(est, with_noise(s, noise, seed)) for seed, s in slopes.items()])
+                    fit_s = (perf_counter() - t0) / len(seeds)
+                    for layer in range(len(SPEEDS)):
+                        e = err[:, layer]
+                        print(f"{diameter:.0f} m noise {noise} frames {frames} layer {layer} ({SPEEDS[layer]} m/s "
+                              f"{DIRECTIONS[layer]} deg f {FRACTIONS[layer]}): speed % {100 * e[:, 0].mean():+.1f} "
+                              f"({100 * e[:, 0].std():.1f}) [{100 * np.abs(e[:, 0]).max():.1f}] direction deg "
+                              f"{e[:, 1].mean():+.1f} ({e[:, 1].std():.1f}) [{np.abs(e[:, 1]).max():.1f}] fraction "
+                              f"{e[:, 2].mean():+.3f} ({e[:, 2].std():.3f}); {fit_s:.1f} s per seed")
     elif what == "cost":
         for g in (build_geometry(8.0, 16, 10, 0.5), build_geometry(16.0, 32, 10, 0.5)):
             update_us, estimate_ms = update_cost(g)

@@ -20,6 +20,7 @@ from conftest import load_run
 from aotorch.loop import run_loop
 from aotorch.run import build_profiler, build_run, noise_schedule
 from aotorch.schema import ConfigError
+from aotorch.turbulence_model import layer_change
 
 T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "telescope.domains_per_side=2",
       "telescope.domain_margin=1", "telescope.domain_min_actuators=1"]
@@ -49,15 +50,21 @@ def _run(tmp_path, overrides, steps, tripwire=False):
     return run, system, built.controller, profiler, result
 
 
-@pytest.mark.parametrize("law", ["kf", "etkf", "letkf"])
-def test_laws_and_the_estimator_never_touch_the_atmosphere(tmp_path, law):
+@pytest.mark.parametrize("law, layers", [("kf", False), ("etkf", False), ("letkf", False), ("letkf", True)])
+def test_laws_and_the_estimator_never_touch_the_atmosphere(tmp_path, law, layers):
     _, system, ctrl, profiler, _ = _run(tmp_path, [f"controller={law}", "profiler=estimated", "profiler.warmup=20",
                                                    "profiler.interval=10", "controller.mode=retune" if law == "kf"
-                                                   else "controller.members=16", *T4], 60, tripwire=True)
+                                                   else "controller.members=16", f"profiler.layers={layers}", *T4],
+                                        60, tripwire=True)
     assert system.atmosphere.callers == {"aotorch.loop"}, system.atmosphere.callers
     assert not any(v is system.atmosphere for v in vars(ctrl).values())
     assert not any(v is system.atmosphere for v in vars(profiler).values())
     assert profiler.history                                     # it did estimate
+    if layers:                                                  # the layers reached the law's frozen-flow model
+        summary = profiler.summary()
+        assert len(summary["layer_speeds_estimate"]) == 3 and ctrl.model.layers is not None
+        in_force = tuple(zip(*ctrl.model.layers))
+        assert layer_change(profiler.sent["layers"], in_force) <= ctrl.model.WIND_STEP
 
 
 def test_the_oracle_is_the_one_profiler_that_reads_the_atmosphere(tmp_path):
