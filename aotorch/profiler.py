@@ -1,4 +1,5 @@
-r"""Turbulence profiling from pseudo-open-loop slopes: the WFS noise variance, r0 and the wind speed scale.
+r"""Turbulence profiling from pseudo-open-loop slopes: the WFS noise variance, r0, the wind speed scale and,
+optionally, each layer's velocity and Cn2 fraction (:class:`LayerVelocityEstimator`, below).
 
 A real AO system does not know the turbulence; it sees the pseudo-open-loop (POL) slopes
 
@@ -27,6 +28,7 @@ import math
 from numbers import Real
 
 import numpy as np
+import scipy.ndimage
 import scipy.optimize
 import scipy.sparse
 import torch
@@ -37,8 +39,8 @@ from .geometry import Geometry
 from .turbulence_model import layer_change
 from .wfs import FriedModel
 
-__all__ = ["neighbour_differences", "SlopeStatistics", "TurbulenceEstimator", "difference_kernels", "LaggedDifferenceMaps",
-           "LayerVelocityEstimator", "OracleProfiler", "EstimatedProfiler"]
+__all__ = ["neighbour_differences", "SlopeStatistics", "TurbulenceEstimator", "difference_kernels",
+           "LaggedDifferenceMaps", "LayerVelocityEstimator", "OracleProfiler", "EstimatedProfiler"]
 
 SLOPES, DIFFERENCES = 0, 1           # channel rows of SlopeStatistics.moments()
 DEFAULT_WINDOW = 500                 # frames (1 s at 500 Hz); lambda = 1 - 1 / window
@@ -408,7 +410,6 @@ def difference_kernels(L0: float, pitch: float, extent: float, step: float = 0.1
     (o_j, t_j) the channel's corner taps (:func:`_difference_taps`), d the pitch, B_1 the Von Karman covariance at
     r0 = 1 m. Returns (u [G], K [2, G, G] as cubic-spline coefficients for ``scipy.ndimage.map_coordinates``
     with ``prefilter=False``)."""
-    import scipy.ndimage
     u = np.arange(-extent, extent + step / 2, step)
     out = []
     for taps in _difference_taps():
@@ -524,14 +525,14 @@ class LayerVelocityEstimator:
         C_tau^c(delta) = sum_l a_l K_c(delta - tau s_l) + b_tau^c,     s_l = v_l dt / d  (subapertures per frame),
 
     (b_tau^c: a constant per map that takes up what the finite pupil and the forgetting leave of the largest
-    scales). The fit minimises sum over lags, channels and offsets with at least a quarter of the pairs of
-    the squared misfit: for given s_l the a_l >= 0 and b are a non-negative least-squares problem (the b by
-    removing the per-map means), the s_l a bounded nonlinear least-squares problem (|tau_max s_l| <= R per
-    component: the peak in the map), started from
-    (i) a greedy matching pursuit over the integer map offsets (each step adds the shift that most reduces the
-    misfit: a CLEAN of the map, which needs no prior) and (ii) the configured profile at the scalar wind scale;
-    the better fit wins. Differencing the slopes suppresses the slowly renewed large scales, so each layer is a
-    peak about one subaperture wide.
+    scales). The fit minimises the squared misfit summed over the lags, the channels and the offsets that have at
+    least a quarter of the pairs of offset 0. For given s_l the a_l >= 0 and the b are linear (a non-negative
+    least-squares problem once the per-map means are removed: variable projection); the s_l are a bounded
+    nonlinear least-squares problem (|tau_max s_l| <= R per component: the peak inside the map), started from
+    (i) a stagewise CLEAN of the maps: add the integer map offset whose kernel most reduces the misfit, refit
+    all layers so far, repeat per layer (needs no prior); (ii) the configured profile at the scalar wind scale;
+    (iii) the previous estimate. The best fit wins. Differencing the slopes suppresses the slowly renewed large
+    scales, so each layer is a peak about one subaperture wide.
 
     The lags are tau_max = round(3 d / (v_max dt)) (the fastest configured layer moves 3 subapertures) and
     tau_max / 2 (rounded up), the map radius R = min(7, n - 2) subapertures.
@@ -574,7 +575,6 @@ class LayerVelocityEstimator:
     def _columns(self, shifts: np.ndarray, cells) -> np.ndarray:
         """[cells, L]: the map model sum over (lag, channel, offset) of K_c(delta - tau s_l) for shifts [L, 2]
         (row, col; subapertures per frame), each map's mean removed; rows ordered (lag, channel, offset)."""
-        import scipy.ndimage
         step, origin = self._u[1] - self._u[0], self._u[0]
         shifts = np.atleast_2d(shifts)
         tau = np.asarray(self.lags, dtype=float)
@@ -597,7 +597,6 @@ class LayerVelocityEstimator:
         Returns dict(speeds (m/s), directions (deg from +x), fractions (sum 1), misfit (relative residual norm)),
         each layer's entries in the order of the configured layers they are closest to (an assignment on the
         velocities at ``wind_scale``)."""
-        import scipy.optimize
         maps, count = self.maps.maps(self.radius)
         cells = count >= self.min_pairs[:, None, None]
         data = np.concatenate([(m[cells[c]] - m[cells[c]].mean()) for lag in maps for c, m in enumerate(lag)])
@@ -731,9 +730,12 @@ class EstimatedProfiler:
         self.warmup = max(self.warmup, self.estimator.lags + 2)
         self.layers = None
         if layers:
-            self.layers = LayerVelocityEstimator(plant.geometry, prior.L0, prior.speeds, prior.directions,
-                                                 prior.fractions, prior.dt, self.estimator.statistics.forgetting,
-                                                 plant.fried.device, plant.fried.dtype)
+            try:
+                self.layers = LayerVelocityEstimator(plant.geometry, prior.L0, prior.speeds, prior.directions,
+                                                     prior.fractions, prior.dt, self.estimator.statistics.forgetting,
+                                                     plant.fried.device, plant.fried.dtype)
+            except ValueError as err:
+                raise ValueError(f"layers: {err}") from None
             self.warmup = max(self.warmup, self.layers.lags[-1] + 2)
         self.reset()
 

@@ -141,6 +141,13 @@ def test_bad_profiler_settings_name_the_field(tmp_path, override, field):
         load_run(tmp_path, ["profiler=estimated", override, *T4])
 
 
+def test_layers_need_a_pupil_of_six_subapertures(tmp_path):
+    small = ["telescope.name=t3", "telescope.diameter=2.5", "telescope.n_subaps=5", "telescope.domains_per_side=1",
+             "telescope.domain_margin=1", "telescope.domain_min_actuators=1"]
+    with pytest.raises(ConfigError, match=r"^profiler\.layers: per-layer velocities need at least 6 subapertures"):
+        _run(tmp_path, ["profiler=estimated", "profiler.layers=true", *small], 10)
+
+
 def test_a_static_profile_needs_lags(tmp_path):
     with pytest.raises(ConfigError, match=r"^profiler\.lags: a static profile"):
         _run(tmp_path, ["profiler=estimated", "atmosphere.speeds=[0.0,0.0,0.0]", "model=ar1", *T4], 10)
