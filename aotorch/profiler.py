@@ -66,7 +66,25 @@ def neighbour_differences(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([first, first + n_sub]), np.concatenate([second, second + n_sub])
 
 
-class SlopeStatistics:
+class _ForgottenLaggedSums:
+    """What the lagged running sums share: a ring of past frames (``_ring``), the sums (``_sums``), the frame count
+    and the forgetting factor lambda; subclasses set them and ``_lag_values`` (the lags tau of the sums)."""
+
+    def reset(self) -> None:
+        """Forget every frame."""
+        self._ring.zero_()
+        self._sums.zero_()
+        self.frames = 0
+
+    def weights(self) -> np.ndarray:
+        """W_k(tau) = sum_{j=tau}^{k-1} lambda^(k-1-j) per lag (k - tau for lambda = 1): the forgotten count of the
+        frames that entered each lag's sum."""
+        n = np.clip(self.frames - np.asarray(self._lag_values), 0, None).astype(float)
+        lam = self.forgetting
+        return n if lam == 1.0 else -np.expm1(n * math.log(lam)) / (1.0 - lam)
+
+
+class SlopeStatistics(_ForgottenLaggedSums):
     r"""Lagged second moments of the POL slopes and of their neighbour differences, with exponential forgetting.
 
     Per frame k (counted from 0 since the last reset), with z_k = [y_k; y_k[first] - y_k[second]] [p + q]:
@@ -120,12 +138,7 @@ class SlopeStatistics:
         self._lagged_slots = (slot[:, None] - slot[None, :]) % ring                # [ring, L+1]: slot of z_{k-tau}
         self._ring = torch.zeros(ring, width, device=self.device, dtype=dtype)
         self._sums = torch.zeros(self.max_lag + 1, 2, device=self.device, dtype=dtype)
-        self.frames = 0
-
-    def reset(self) -> None:
-        """Forget every frame."""
-        self._ring.zero_()
-        self._sums.zero_()
+        self._lag_values = np.arange(self.max_lag + 1)
         self.frames = 0
 
     def update(self, y_pol: torch.Tensor) -> None:
@@ -143,12 +156,6 @@ class SlopeStatistics:
         lagged = self._ring.index_select(0, self._lagged_slots[slot])             # [L+1, p+q]: z_{k-tau}
         self._sums.addmm_(lagged, z[:, None] * self._channel, beta=self.forgetting)
         self.frames += 1
-
-    def weights(self) -> np.ndarray:
-        """W_k(tau) [L+1]: the forgotten count of frames that entered each lag's sum."""
-        n = np.clip(self.frames - np.arange(self.max_lag + 1), 0, None).astype(float)
-        lam = self.forgetting
-        return n if lam == 1.0 else -np.expm1(n * math.log(lam)) / (1.0 - lam)
 
     def moments(self) -> np.ndarray:
         """C [2, L+1] (float64, host): row SLOPES and row DIFFERENCES of C_c(tau), tau = 0..L; needs > L frames."""
@@ -426,7 +433,7 @@ def difference_kernels(L0: float, pitch: float, extent: float, step: float = 0.1
     return u, np.stack(out)
 
 
-class LaggedDifferenceMaps:
+class LaggedDifferenceMaps(_ForgottenLaggedSums):
     r"""Spatio-temporal cross-covariance maps of the longitudinal slope differences, with exponential forgetting.
 
     z_k^c [n, n]: channel c of frame k on the n x n subaperture grid, z^x(r, j) = s_x(r, j+1) - s_x(r, j) and
@@ -476,11 +483,7 @@ class LaggedDifferenceMaps:
         self._lags = torch.as_tensor(self.lags, device=self.device)
         m = np.fft.rfft2(np.stack([mx, my]).astype(float), s=(self.size, self.size))
         self.count = np.rint(np.fft.irfft2(np.conj(m) * m, s=(self.size, self.size)))                # N_c [2, 2n, 2n]
-        self.frames = 0
-
-    def reset(self) -> None:
-        self._ring.zero_()
-        self._sums.zero_()
+        self._lag_values = np.array(self.lags)
         self.frames = 0
 
     def update(self, y_pol: torch.Tensor) -> None:
@@ -498,11 +501,6 @@ class LaggedDifferenceMaps:
         lagged = self._ring.index_select(0, (slot - self._lags) % ring)
         self._sums.mul_(self.forgetting).add_(lagged.conj_physical() * spectrum)
         self.frames += 1
-
-    def weights(self) -> np.ndarray:
-        n = np.clip(self.frames - np.array(self.lags), 0, None).astype(float)
-        lam = self.forgetting
-        return n if lam == 1.0 else -np.expm1(n * math.log(lam)) / (1.0 - lam)
 
     def maps(self, radius: int) -> tuple[np.ndarray, np.ndarray]:
         """(C [lags, 2, 2R+1, 2R+1], N [2, 2R+1, 2R+1]): the maps and pair counts at offsets -R..R (row, col),
