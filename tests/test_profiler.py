@@ -9,12 +9,22 @@ import sys
 
 import numpy as np
 import pytest
+import scipy.ndimage
 import torch
+from scipy.optimize import linear_sum_assignment
 
 from aotorch.atmosphere import FrozenFlowAtmosphere, von_karman_covariance
 from aotorch.geometry import build_geometry
-from aotorch.profiler import (DIFFERENCES, SLOPES, LaggedDifferenceMaps, LayerVelocityEstimator, SlopeStatistics,
-                              TurbulenceEstimator, difference_kernels, neighbour_differences)
+from aotorch.profiler import (
+    DIFFERENCES,
+    SLOPES,
+    LaggedDifferenceMaps,
+    LayerVelocityEstimator,
+    SlopeStatistics,
+    TurbulenceEstimator,
+    difference_kernels,
+    neighbour_differences,
+)
 from aotorch.wfs import FriedModel, ShackHartmann
 
 R0, L0, DT = 0.525, 25.0, 0.002
@@ -288,7 +298,6 @@ def layer_estimator(geometry, directions=DIRECTIONS, forgetting=1.0) -> LayerVel
 def layer_errors(est: LayerVelocityEstimator, slopes: torch.Tensor, wind_scale: float = 1.0) -> np.ndarray:
     """[layers, 3]: (relative speed error, direction error in deg, fraction error) of each true layer against the
     estimate nearest to it in velocity (an assignment), so a wrong prior's order does not matter."""
-    from scipy.optimize import linear_sum_assignment
     est.reset()
     for y in slopes:
         est.update(y)
@@ -338,7 +347,6 @@ def test_difference_kernel_is_the_von_karman_covariance_of_the_difference_rows(g
     """K_c(delta) at integer offsets against t_i^T Sigma_phi t_j of two difference rows built from the dense
     Fried matrix D and B(|x_a - x_b|) between the actuators (r0 = 1 m), for a few pairs."""
     u, coefficients = difference_kernels(L0, geometry.pitch, 6.0)
-    import scipy.ndimage
     D = FriedModel(geometry).dense().numpy()
     xy = geometry.actuator_xy
     sigma = von_karman_covariance(np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)), 1.0, L0)
@@ -346,13 +354,14 @@ def test_difference_kernel_is_the_von_karman_covariance_of_the_difference_rows(g
     index[geometry.valid_subaps] = np.arange(geometry.n_valid_subaps)
     n_sub = geometry.n_valid_subaps
     step = u[1] - u[0]
+    def row(c, along, r, col):                              # difference row of channel c at subaperture (r, col)
+        a, b = index[r, col], index[r + along[0], col + along[1]]
+        assert a >= 0 and b >= 0
+        return D[b + c * n_sub] - D[a + c * n_sub]
+
     for c, along in ((0, (0, 1)), (1, (1, 0))):
-        def row(r, col):                                     # difference row of channel c at subaperture (r, col)
-            a, b = index[r, col], index[r + along[0], col + along[1]]
-            assert a >= 0 and b >= 0
-            return D[b + c * n_sub] - D[a + c * n_sub]
         for (r1, c1), (dr, dc) in [((7, 7), (0, 0)), ((7, 7), (0, 2)), ((6, 5), (1, -1)), ((5, 7), (3, 1))]:
-            t1, t2 = row(r1, c1), row(r1 + dr, c1 + dc)
+            t1, t2 = row(c, along, r1, c1), row(c, along, r1 + dr, c1 + dc)
             exact = t1 @ sigma @ t2
             k = scipy.ndimage.map_coordinates(coefficients[c], [[(dr - u[0]) / step], [(dc - u[0]) / step]],
                                               order=3, prefilter=False)[0]
