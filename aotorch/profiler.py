@@ -764,8 +764,11 @@ class EstimatedProfiler:
             est.update(layer_speeds=lay["speeds"], layer_directions=lay["directions"],
                        layer_fractions=lay["fractions"], layer_misfit=lay["misfit"])
             entry.update({key: est[key] for key in ("layer_speeds", "layer_directions", "layer_fractions")})
-            params["layers"] = tuple(zip(lay["speeds"], lay["directions"], lay["fractions"]))
-            moved = moved or layer_change(params["layers"], self.sent["layers"]) > self.tolerance
+            if sum(lay["fractions"]) > 0:            # no turbulence in the maps: keep the layers last reported
+                params["layers"] = tuple(zip(lay["speeds"], lay["directions"], lay["fractions"]))
+                moved = moved or layer_change(params["layers"], self.sent["layers"]) > self.tolerance
+            else:
+                params["layers"] = self.sent["layers"]
         self.last = est
         self.history.append(entry)
         if not moved:

@@ -145,7 +145,7 @@ class _Log:
     def estimate(self, k, error_rms):
         pass
 
-    def profiler(self, k, profiler, truth):
+    def profiler(self, k, profiler, truth, layers=None):
         pass
 
     def image(self, k, residual, pupil):

@@ -151,3 +151,27 @@ def test_layers_need_a_pupil_of_six_subapertures(tmp_path):
 def test_a_static_profile_needs_lags(tmp_path):
     with pytest.raises(ConfigError, match=r"^profiler\.lags: a static profile"):
         _run(tmp_path, ["profiler=estimated", "atmosphere.speeds=[0.0,0.0,0.0]", "model=ar1", *T4], 10)
+
+
+def test_tensorboard_logs_each_layer_estimate_next_to_its_truth(tmp_path):
+    """RunLogger.profiler with a profiler that estimated layers: per-layer estimate and true scalars (true speeds
+    = configured speeds x the true wind scale)."""
+    from types import SimpleNamespace
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from aotorch.logger import RunLogger
+    logger = RunLogger(str(tmp_path), burn_in=0)
+    last = dict(r0=0.5, wind_scale=1.4, noise_variance=0.1, layer_speeds=[10.0, 20.0],
+                layer_directions=[1.0, 91.0], layer_fractions=[0.6, 0.4])
+    logger.profiler(99, SimpleNamespace(last=last), dict(r0=0.525, wind_scale=1.5, noise_variance=0.1),
+                    ((7.5, 12.5), (0.0, 90.0), (0.55, 0.45)))
+    logger.writer.close()
+    acc = EventAccumulator(str(tmp_path))
+    acc.Reload()
+    value = {tag: acc.Scalars(tag)[0].value for tag in acc.Tags()["scalars"]}
+    assert value["turbulence/layer1_speed_estimate"] == pytest.approx(20.0)
+    assert value["turbulence/layer1_speed_true"] == pytest.approx(1.5 * 12.5)
+    assert value["turbulence/layer0_direction_true"] == pytest.approx(0.0)
+    assert value["turbulence/layer0_fraction_estimate"] == pytest.approx(0.6)
+    assert value["turbulence/wind_scale_true"] == pytest.approx(1.5)
