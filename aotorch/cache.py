@@ -173,10 +173,11 @@ class Cache:
                 magic = next((m for m in (_MAGIC, _MAGIC_V1) if header.startswith(m)), None)
                 digest, stored_key = header[len(magic):].split(b" ") if magic else (b"", b"")
                 h = hashlib.sha256() if magic == _MAGIC_V1 else _Crc32()
-                if stored_key.decode() == key:         # a foreign header is rejected without reading the payload
+                ours = stored_key.decode() == key
+                if ours:                               # a foreign header is rejected without reading the payload
                     for chunk in iter(lambda: f.read(1 << 24), b""):
                         h.update(chunk)
-                if stored_key.decode() != key or h.hexdigest() != digest.decode():
+                if not ours or h.hexdigest() != digest.decode():
                     warn(f"cache entry {path} is damaged (checksum or key mismatch): recomputing it")
                     return None
                 f.seek(len(header) + 1)

@@ -178,7 +178,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
                     if logger is not None:
                         logger.frames(k_window, chunk, window_ms[-1], scalars)
                         logger.profiler(k, profiler, dict(atm.params(k), noise_variance=noise_variance(k)),
-                                        getattr(atm, "layer_profile", None))
+                                        atm.layer_profile)
                     t_window, k_window = time.perf_counter(), k + 1
     except KeyboardInterrupt:
         raise RunInterrupted(k, steps, k_window) from None

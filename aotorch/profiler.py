@@ -37,7 +37,7 @@ from .arguments import integer, positive
 from .atmosphere import von_karman_covariance
 from .geometry import Geometry
 from .turbulence_model import layer_change
-from .wfs import FriedModel
+from .wfs import FRIED_CORNERS, FRIED_WEIGHTS_X, FRIED_WEIGHTS_Y, FriedModel
 
 __all__ = ["neighbour_differences", "SlopeStatistics", "TurbulenceEstimator", "difference_kernels",
            "LaggedDifferenceMaps", "LayerVelocityEstimator", "OracleProfiler", "EstimatedProfiler"]
@@ -69,6 +69,13 @@ def neighbour_differences(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
 class _ForgottenLaggedSums:
     """What the lagged running sums share: a ring of past frames (``_ring``), the sums (``_sums``), the frame count
     and the forgetting factor lambda; subclasses set them and ``_lag_values`` (the lags tau of the sums)."""
+
+    @staticmethod
+    def _forgetting(forgetting) -> float:
+        """lambda, checked: a number in (0, 1]."""
+        if not isinstance(forgetting, Real) or isinstance(forgetting, bool) or not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        return float(forgetting)
 
     def reset(self) -> None:
         """Forget every frame."""
@@ -114,8 +121,7 @@ class SlopeStatistics(_ForgottenLaggedSums):
                  dtype: torch.dtype = torch.float64):
         self.n_slopes = integer("n_slopes", n_slopes, 1)
         self.max_lag = integer("max_lag", max_lag, 0)
-        if not isinstance(forgetting, Real) or isinstance(forgetting, bool) or not 0.0 < forgetting <= 1.0:
-            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self.forgetting = self._forgetting(forgetting)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a real floating torch dtype, got {dtype!r}")
         first, second = np.asarray(first), np.asarray(second)
@@ -124,7 +130,6 @@ class SlopeStatistics(_ForgottenLaggedSums):
                              f"{first.shape} and {second.shape}")
         if min(first.min(), second.min()) < 0 or max(first.max(), second.max()) >= self.n_slopes:
             raise ValueError(f"first and second must index the {self.n_slopes} slopes")
-        self.forgetting = float(forgetting)
         self.device, self.dtype = torch.device(device), dtype
         self.rows = np.array([self.n_slopes, first.size])                           # n_c
         self._pairs = torch.as_tensor(np.concatenate([first, second]), device=self.device)
@@ -399,13 +404,14 @@ def _wind_range(wind_range) -> tuple[float, float]:
 
 def _difference_taps() -> tuple[list, list]:
     """The corner taps ((row, col) offset in subapertures, weight) of the two longitudinal difference channels:
-    x-slopes differenced along x (col), y-slopes along y (row), each the difference of two Fried slopes
-    (s_x = (b + e - a - c) / 2, s_y = (c + e - a - b) / 2 on the corners a, b, c, e of :class:`FriedModel`)."""
-    corners = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], float)
-    gx, gy = np.array([-0.5, 0.5, -0.5, 0.5]), np.array([-0.5, -0.5, 0.5, 0.5])
-    x = [(c + (0, 1), w) for c, w in zip(corners, gx)] + [(c, -w) for c, w in zip(corners, gx)]
-    y = [(c + (1, 0), w) for c, w in zip(corners, gy)] + [(c, -w) for c, w in zip(corners, gy)]
-    return x, y
+    x-slopes differenced along x (col), y-slopes along y (row), each the difference of two Fried slopes (the
+    stencil of :class:`FriedModel`: ``FRIED_CORNERS``, ``FRIED_WEIGHTS_X``, ``FRIED_WEIGHTS_Y``)."""
+    corners = np.array(FRIED_CORNERS, float)
+
+    def differenced(weights, along):          # the slope at the next subaperture along ``along`` minus this one
+        return [(c + along, w) for c, w in zip(corners, weights)] + [(c, -w) for c, w in zip(corners, weights)]
+
+    return differenced(FRIED_WEIGHTS_X, (0, 1)), differenced(FRIED_WEIGHTS_Y, (1, 0))
 
 
 def difference_kernels(L0: float, pitch: float, extent: float, step: float = 0.125) -> tuple[np.ndarray, np.ndarray]:
@@ -461,9 +467,7 @@ class LaggedDifferenceMaps(_ForgottenLaggedSums):
         self.lags = tuple(integer("lags", t, 1) for t in lags)
         if not self.lags:
             raise ValueError("lags must list at least one lag")
-        if not isinstance(forgetting, Real) or isinstance(forgetting, bool) or not 0.0 < forgetting <= 1.0:
-            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
-        self.forgetting = float(forgetting)
+        self.forgetting = self._forgetting(forgetting)
         self.n = n = geometry.n_subaps
         self.size = 2 * n
         self.device, self.dtype = torch.device(device), dtype
@@ -739,10 +743,9 @@ class EstimatedProfiler:
 
     def reset(self) -> None:
         self.estimator.reset()
-        if self.layers is not None:
-            self.layers.reset()
         self.sent = dict(r0=self.prior.r0, wind_scale=1.0, noise_variance=self.plant.noise_variance)
         if self.layers is not None:
+            self.layers.reset()
             self.sent["layers"] = tuple(zip(self.prior.speeds, self.prior.directions, self.prior.fractions))
         self.last, self.history, self.updates = None, [], 0
 

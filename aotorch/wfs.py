@@ -12,6 +12,12 @@ import torch
 
 from .geometry import Geometry
 
+# The Fried stencil: the corners a, b, c, e of a subaperture at (row, col) offsets (0, 0), (0, 1), (1, 0), (1, 1)
+# in actuator pitches, and the weights of s_x = ((b + e) - (a + c)) / 2 and s_y = ((c + e) - (a + b)) / 2.
+FRIED_CORNERS = ((0, 0), (0, 1), (1, 0), (1, 1))
+FRIED_WEIGHTS_X = (-0.5, 0.5, -0.5, 0.5)
+FRIED_WEIGHTS_Y = (-0.5, -0.5, 0.5, 0.5)
+
 WFS_MODELS = ("fried", "gradient")
 
 
@@ -116,7 +122,7 @@ class FriedModel:
         grid = geometry.actuator_index_grid
         rc = geometry.subap_rc
         r, c = rc[:, 0], rc[:, 1]
-        corners = np.stack([grid[r, c], grid[r, c + 1], grid[r + 1, c], grid[r + 1, c + 1]], axis=1)   # a, b, c, e
+        corners = np.stack([grid[r + dr, c + dc] for dr, dc in FRIED_CORNERS], axis=1)               # a, b, c, e
         if (corners < 0).any():
             raise AssertionError("a valid subaperture lacks a Fried corner actuator")
         self.corners = torch.as_tensor(corners, device=device)       # [n_valid_subaps, 4]
@@ -125,7 +131,7 @@ class FriedModel:
         rows = np.repeat(np.arange(2 * ns), 4)
         cols = np.concatenate([corners, corners]).reshape(-1)
         # s_x = (b + e - a - c) / 2, s_y = (c + e - a - b) / 2 in the corner order a, b, c, e
-        vals = np.concatenate([np.tile([-0.5, 0.5, -0.5, 0.5], ns), np.tile([-0.5, -0.5, 0.5, 0.5], ns)])
+        vals = np.concatenate([np.tile(FRIED_WEIGHTS_X, ns), np.tile(FRIED_WEIGHTS_Y, ns)])
         coo = torch.sparse_coo_tensor(torch.as_tensor(np.stack([rows, cols])), torch.as_tensor(vals),
                                       (2 * ns, geometry.n_actuators), check_invariants=False).coalesce()
         with warnings.catch_warnings():          # torch marks CSR "beta"; the product is all that is used
