@@ -159,6 +159,17 @@ class ProfilerConfig:
     layers: bool = described(False, doc="estimated: also each layer's speed, direction and Cn2 fraction (lagged "
                                         "slope-difference maps, SLODAR-like); they replace the configured layers "
                                         "of model=frozen_flow")
+    restart: float = bounded(0.15, 0, 10, doc="estimated: change detection, a relative threshold (0: off); when "
+                                              "the short window's r0, wind or noise differs from the window's by "
+                                              "more, the window forgets the frames before the change")
+    restart_window: Optional[int] = bounded(None, 10, 10**6, doc="estimated: forgetting time of the change "
+                                                                 "detector's short window (frames; null: window / 5)")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        if self.restart > 0 and self.restart_window is not None and self.restart_window >= self.window:
+            return [("profiler.restart_window", f"must be shorter than profiler.window ({self.window}) to detect a "
+                                                f"change, got {self.restart_window}")]
+        return []
 
 
 @dataclass

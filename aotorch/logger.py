@@ -48,6 +48,8 @@ class RunLogger:
         if last:
             for name in ("r0", "wind_scale", "noise_variance"):
                 w.add_scalar(f"turbulence/{name}_estimate", float(last[name]), k)
+            if "restarts" in last:                   # the change detector's restarts so far
+                w.add_scalar("turbulence/restarts", float(last["restarts"]), k)
             if "layer_speeds" in last and layers is not None:
                 speeds, directions, fractions = layers
                 true = {"speed": [truth.get("wind_scale", 1.0) * v for v in speeds], "direction": directions,

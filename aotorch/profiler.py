@@ -219,6 +219,15 @@ class TurbulenceEstimator:
         tau_c = d / (v_bar dt) the frames the wind takes to cross a subaperture d,
         v_bar = (sum_l f_l v_l^(5/3))^(3/5).
     wind_range : (low, high) of the wind scale solution, 0 < low < 1 < high.
+    restart : change detection, a relative threshold > 0 (0: off). A second set of moments with the short
+        forgetting time ``restart_window`` runs beside the first; when its estimate of r0, the wind scale or the
+        noise variance differs from the long window's by more than ``restart`` (relative), the turbulence has
+        changed: both windows forget every frame (:meth:`SlopeStatistics.reset`; the short one too, or its frames
+        from before the change would set off another restart) and this estimate is the short window's. A
+        forgetting window of W frames follows a step with a lag of about W frames (the seed-mean r0
+        error of a 500-frame window settles within 5 % some 850 frames after the README's step); after a restart
+        the next estimates average only frames after the change. Its cost: O(p L) more work per frame.
+    restart_window : forgetting time of the short window (frames, >= 1).
 
     Raises
     ------
@@ -233,7 +242,8 @@ class TurbulenceEstimator:
 
     def __init__(self, geometry: Geometry, fried: FriedModel, L0: float, speeds, directions_deg, fractions,
                  dt: float, window: float = DEFAULT_WINDOW, lags: int | None = None,
-                 wind_range: tuple[float, float] = (0.05, 5.0)):
+                 wind_range: tuple[float, float] = (0.05, 5.0), restart: float = 0.0,
+                 restart_window: float = 100):
         if not isinstance(geometry, Geometry):
             raise ValueError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(fried, FriedModel) or fried.shape != (geometry.n_slopes, geometry.n_actuators):
@@ -257,6 +267,17 @@ class TurbulenceEstimator:
         first, second = neighbour_differences(geometry)
         self.statistics = SlopeStatistics(geometry.n_slopes, first, second, self.lags, 1.0 - 1.0 / self.window,
                                           fried.device, fried.dtype)
+        if not isinstance(restart, Real) or isinstance(restart, bool) or not 0 <= restart < math.inf:
+            raise ValueError(f"restart must be a finite relative threshold >= 0 (0: off), got {restart!r}")
+        if not isinstance(restart_window, Real) or isinstance(restart_window, bool) \
+                or not 1 <= restart_window < math.inf:
+            raise ValueError(f"restart_window must be a finite number of frames >= 1, got {restart_window!r}")
+        self.restart, self.restart_window = float(restart), float(restart_window)
+        self.short = None                                  # the short window's moments (change detection)
+        if self.restart > 0:
+            self.short = SlopeStatistics(geometry.n_slopes, first, second, self.lags, 1.0 - 1.0 / self.restart_window,
+                                         fried.device, fried.dtype)
+        self.restarts, self._held = 0, None
         d = _sparse_rows(fried)
         diff = scipy.sparse.csr_matrix((np.r_[np.ones(first.size), -np.ones(first.size)],
                                         (np.r_[np.arange(first.size), np.arange(first.size)], np.r_[first, second])),
@@ -270,10 +291,15 @@ class TurbulenceEstimator:
     def reset(self) -> None:
         """Forget every frame."""
         self.statistics.reset()
+        if self.short is not None:
+            self.short.reset()
+        self.restarts, self._held = 0, None
 
     def update(self, y_pol: torch.Tensor) -> None:
         """Add one frame of POL slopes y_pol [p] (the device and dtype of ``fried``); no host synchronisation."""
         self.statistics.update(y_pol)
+        if self.short is not None:
+            self.short.update(y_pol)
 
     def model(self, channel: int, u) -> np.ndarray:
         """M_c(u) (rad^2 at r0 = 1 m): the model lag covariance of channel SLOPES | DIFFERENCES at u frames of the
@@ -289,11 +315,32 @@ class TurbulenceEstimator:
     def estimate(self) -> dict:
         """The estimates from the frames since the last reset (needs more than ``lags`` frames; host sync).
 
+        With ``restart`` > 0 the long window's estimate is compared with the short window's first (see the class
+        doc): on a change both windows are reset and the short window's estimate is returned, and returned again
+        until the windows hold more than ``lags`` frames.
+
         Returns
         -------
-        dict(r0 (m), noise_variance (rad^2 per slope), wind_scale, r0_trace (m), frames (int)).
+        dict(r0 (m), noise_variance (rad^2 per slope), wind_scale, r0_trace (m), frames (int: of the long window,
+        before a restart), restarted (bool: this call detected a change and reset the windows)).
         """
-        c = self.statistics.moments()
+        if self.statistics.frames <= self.lags and self._held is not None:
+            return dict(self._held, restarted=False)       # just restarted: the estimate of the restart holds
+        long = dict(self._estimate(self.statistics.moments()), restarted=False)
+        if self.short is None:
+            return long
+        short = self._estimate(self.short.moments())
+        if any(abs(short[key] / long[key] - 1) > self.restart
+               for key in ("r0", "wind_scale", "noise_variance") if long[key] > 0 and math.isfinite(long[key])):
+            self.statistics.reset()                        # both windows forget the frames before the change, so
+            self.short.reset()                             # that they compare frames after it from now on
+            self.restarts += 1
+            self._held = dict(short, frames=long["frames"])
+            return dict(self._held, restarted=True)
+        return long
+
+    def _estimate(self, c: np.ndarray) -> dict:
+        """The estimates from the channel moments c [2, L+1] of a :class:`SlopeStatistics` (steps 1-4 above)."""
         a, b = self.wind_lags
         wind = self._wind_scale(c[DIFFERENCES, b] / c[DIFFERENCES, a])
         noise = (c[DIFFERENCES, 0] - _turbulent_lag0(c[DIFFERENCES])) / self._noise_gain
@@ -713,13 +760,15 @@ class EstimatedProfiler:
     interval, warmup : frames between estimates, frames before the first one.
     tolerance : relative change that is reported.
     layers : also estimate the per-layer velocities (reported as ``params["layers"]``).
+    restart, restart_window : the TurbulenceEstimator's change detection (0: off); a detected change also resets
+        the layer maps, and the layers last reported are kept until the next estimate.
     """
 
     name = "estimated"
     NOISE_FLOOR = 1e-6           # rad^2: an estimated noise of 0 would make R singular
 
     def __init__(self, plant, prior, window: float, interval: int, warmup: int, tolerance: float,
-                 lags: int | None = None, layers: bool = False):
+                 lags: int | None = None, layers: bool = False, restart: float = 0.0, restart_window: float = 100):
         self.plant, self.prior = plant, prior
         self.interval, self.warmup = integer("interval", interval, 1), integer("warmup", warmup, 1)
         if not isinstance(tolerance, Real) or not 0 <= tolerance < math.inf:
@@ -728,7 +777,8 @@ class EstimatedProfiler:
             raise ValueError(f"layers must be true or false, got {layers!r}")
         self.tolerance = float(tolerance)
         self.estimator = TurbulenceEstimator(plant.geometry, plant.fried, prior.L0, prior.speeds, prior.directions,
-                                             prior.fractions, prior.dt, window=window, lags=lags)
+                                             prior.fractions, prior.dt, window=window, lags=lags, restart=restart,
+                                             restart_window=restart_window)
         self.warmup = max(self.warmup, self.estimator.lags + 2)
         self.layers = None
         if layers:
@@ -761,8 +811,15 @@ class EstimatedProfiler:
         params = dict(r0=est["r0"], wind_scale=est["wind_scale"],
                       noise_variance=max(est["noise_variance"], self.NOISE_FLOOR))
         entry = {"frame": k, **{key: est[key] for key in ("r0", "wind_scale", "noise_variance")}}
+        if est["restarted"]:
+            entry["restarted"] = True
         moved = any(abs(params[key] / self.sent[key] - 1) > self.tolerance for key in params)
-        if self.layers is not None:
+        if self.layers is not None and (est["restarted"] or self.layers.maps.frames <= max(self.layers.lags)):
+            if est["restarted"]:                     # the maps mix both sides of the change: start them again
+                self.layers.reset()
+            params["layers"] = self.sent["layers"]   # until the maps hold enough frames: the layers last reported
+            est.update({key: value for key, value in (self.last or {}).items() if key.startswith("layer_")})
+        elif self.layers is not None:
             lay = self.layers.estimate(est["wind_scale"])
             est.update(layer_speeds=lay["speeds"], layer_directions=lay["directions"],
                        layer_fractions=lay["fractions"], layer_misfit=lay["misfit"])
@@ -772,6 +829,7 @@ class EstimatedProfiler:
                 moved = moved or layer_change(params["layers"], self.sent["layers"]) > self.tolerance
             else:
                 params["layers"] = self.sent["layers"]
+        est["restarts"] = self.estimator.restarts
         self.last = est
         self.history.append(entry)
         if not moved:
@@ -781,7 +839,8 @@ class EstimatedProfiler:
 
     def summary(self) -> dict:
         last = self.last or {}
-        out = {"profiler": self.name, "profiler_updates": self.updates, "r0_estimate": last.get("r0"),
+        out = {"profiler": self.name, "profiler_updates": self.updates, "profiler_restarts": self.estimator.restarts,
+               "r0_estimate": last.get("r0"),
                "wind_scale_estimate": last.get("wind_scale"), "noise_variance_estimate": last.get("noise_variance"),
                "profiler_history": self.history}
         if self.layers is not None:

@@ -19,6 +19,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import load_run
+
+from aotorch.run import run_experiment
+from aotorch.schema import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
 SUMMARY_KEYS = {"telescope", "controller", "n_actuators", "n_subaps", "n", "p", "steps", "burn_in",
@@ -42,7 +46,14 @@ def summaries(folder: Path) -> list[Path]:
 # ---------------------------------------------------------------------------------------------- the runs
 
 SHORT = ("sim.steps=50", "sim.burn_in=10")
-# (id, overrides, the field the one-line error must name, or a tuple of acceptable fields)
+# (id, overrides, the field the one-line error must name, or a tuple of acceptable fields). The app runs the ids
+# of BAD_CLI as a user would (one subprocess each: one line on stderr, exit 2, nothing written); every other case
+# goes through the same parse_config / run_experiment in-process (test_bad_input_is_one_config_error_line), which
+# costs no interpreter start-up. The CLI cases cover each way an error reaches the user: a range, a type, an
+# unknown key, a cross-field check, a failure found while building (a file as the cache dir, CUDA) and Hydra's
+# own override parser (controller=null).
+BAD_CLI = ("gain", "gain_text", "unknown_field", "burn_in", "cache_dir_file", "controller_null", "cuda",
+           "kf_max_iter")
 BAD = [
     ("gain", ("controller.gain=-1",), "controller.gain"),
     ("noise", ("wfs.noise_variance=-0.1",), "wfs.noise_variance"),
@@ -86,7 +97,7 @@ def jobs() -> dict[str, tuple[str, ...]]:
         "steps0_40m": ("telescope=40m", "sim.steps=0"),
         "multirun": ("-m", "controller.gain=0.3,0.5", "sim.steps=100", "sim.burn_in=10"),
     }
-    for name, overrides, _ in BAD + HYDRA_BAD:
+    for name, overrides, _ in [c for c in BAD if c[0] in BAD_CLI] + HYDRA_BAD:
         if name == "cuda" and CUDA:
             continue
         out[name] = with_short(overrides)
@@ -210,7 +221,8 @@ def test_steps_0_at_40m_writes_the_geometry_only(app_runs):
 # ---------------------------------------------------------------------------------------------- bad input
 
 
-@pytest.mark.parametrize("name, overrides, field", BAD, ids=[c[0] for c in BAD])
+@pytest.mark.parametrize("name, overrides, field", [c for c in BAD if c[0] in BAD_CLI],
+                         ids=[c[0] for c in BAD if c[0] in BAD_CLI])
 def test_bad_input_fails_with_one_clear_line(app_runs, name, overrides, field):
     if name == "cuda" and CUDA:
         pytest.skip("a CUDA device is available: sim.device=cuda is valid here")
@@ -225,6 +237,20 @@ def test_bad_input_fails_with_one_clear_line(app_runs, name, overrides, field):
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
     assert not summaries(tmp), summaries(tmp)
     assert not glob.glob(str(tmp / "run" / "events.out.tfevents.*"))
+
+
+@pytest.mark.parametrize("name, overrides, field", [c for c in BAD if c[0] not in BAD_CLI],
+                         ids=[c[0] for c in BAD if c[0] not in BAD_CLI])
+def test_bad_input_is_one_config_error_line(tmp_path, name, overrides, field):
+    """What main() turns into 'aotorch: error: <line>' and exit 2: a ConfigError of one line that names the field,
+    raised before anything is written."""
+    with pytest.raises(ConfigError) as err:
+        run_experiment(load_run(tmp_path / "cache", with_short(overrides)), str(tmp_path / "run"))
+    line = str(err.value)
+    assert "\n" not in line, line
+    fields = (field,) if isinstance(field, str) else field
+    assert any(f in line for f in fields), line
+    assert not (tmp_path / "run").exists() or not list((tmp_path / "run").iterdir())
 
 
 @pytest.mark.parametrize("name, overrides, group", HYDRA_BAD, ids=[c[0] for c in HYDRA_BAD])

@@ -4,18 +4,27 @@ Each value must either run normally (a short in-process run on a small telescope
 with a ConfigError whose one line names the field: never another exception, never a non-finite summary. The
 fields come from the schemas themselves (fixed groups and every registered law), so a new field is covered the
 day it is declared.
+
+Hydra composes the base config of each law once (:func:`_base`, ~0.3 s a composition); each case parses its
+override with Hydra's own override parser and sets the value on a copy, which is what composition does with a
+value override of an existing key. (Checked: on every case the two give the same ConfigError line or the same
+RunConfig; tests/test_config.py composes real overrides end to end.)
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import json
 import math
 import typing
 
 import pytest
-from conftest import load_run
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from aotorch.config import ChangeConfig, RunConfig
+from aotorch.config import ChangeConfig, RunConfig, compose, explain, parse_config
 from aotorch.controllers import CONTROLLERS
 from aotorch.run import run_experiment
 from aotorch.schema import ConfigError
@@ -65,15 +74,36 @@ def _override(field, kind, value):
     return f"{field}=[{value},{value},{value}]" if kind == "list" else f"{field}={value}"
 
 
-@pytest.mark.parametrize("law, field, kind, value", CASES, ids=[f"{c[0]}-{c[1]}={c[3]}" for c in CASES])
-def test_a_hostile_value_runs_or_names_its_field(tmp_path, law, field, kind, value):
+def base_overrides(law: str, field: str) -> tuple[str, ...]:
     extra = ["experiment=nonstationary", "atmosphere.change.at_step=10"] if field.startswith("atmosphere.change") \
         else []
-    overrides = [f"controller={law}", *T4, *extra, _override(field, kind, value)]
+    overrides = [f"controller={law}", "sim.progress=false", *T4, *extra]
     if law in ("none", "integrator", "kf"):
         overrides.remove("controller.members=8")
+    return tuple(overrides)
+
+
+@functools.lru_cache(maxsize=None)
+def _base(overrides: tuple[str, ...]):
+    return compose(list(overrides))
+
+
+def load_case(cache_dir, law: str, field: str, kind: str, value: str) -> RunConfig:
+    """parse_config of the base config with ``field`` set to the hostile value as Hydra parses it on the command
+    line (ConfigError, one line, for a value the schemas reject)."""
+    cfg = copy.deepcopy(_base(base_overrides(law, field)))
     try:
-        run = load_run(tmp_path / "cache", overrides)
+        OmegaConf.update(cfg, field, OverridesParser.create().parse_override(_override(field, kind, value)).value())
+    except OmegaConfBaseException as err:
+        raise ConfigError(explain(err)) from None
+    cfg.sim.cache_dir = str(cache_dir)
+    return parse_config(cfg)
+
+
+@pytest.mark.parametrize("law, field, kind, value", CASES, ids=[f"{c[0]}-{c[1]}={c[3]}" for c in CASES])
+def test_a_hostile_value_runs_or_names_its_field(tmp_path, law, field, kind, value):
+    try:
+        run = load_case(tmp_path / "cache", law, field, kind, value)
         summary = run_experiment(run, str(tmp_path / "run"))
     except ConfigError as err:
         line = str(err)

@@ -1,7 +1,8 @@
 """The turbulence profiler against open-loop slopes of the real simulator (8 m, Fried WFS, the paper's layers).
 
 In open loop y_pol_k = y_k = S phi_{k-1} + w_k; the estimator is given the slopes, the plant and the configured
-priors only. ``python -m tests.test_profiler frames|16m|window|cost`` prints the measurements of the report.
+priors only. ``python -m tests.test_profiler frames|16m|window|restart|layers|cost`` prints the measurements of the
+report.
 """
 import inspect
 import math
@@ -168,6 +169,32 @@ def test_tracks_the_truth_not_the_prior(geometry, est, r0, wind_scale):
     assert np.all(np.abs(err[:, 2]) < 0.10), err[:, 2]
 
 
+def test_restart_follows_a_step_and_ignores_stationary_sampling_noise(geometry, est, clean):
+    """Change detection (restart 0.15, short window 100 frames) on open-loop slopes: a step r0 0.525 -> 0.35 m, wind
+    x1.5 at frame 1000 is detected at the first estimate after it, and 200 frames after the change the estimate is
+    within 8 % (r0) and 10 % (wind) of the new truth, where the plain 500-frame window is still more than 15 % off.
+    The five stationary seeds, estimated every 50 frames from frame 150 on, restart never."""
+    slopes = with_noise(open_loop_slopes(geometry, frames=1200, seed=5,
+                                         schedule=dict(at_step=1000, r0=0.35, wind_scale=1.5)), 0.1, 5)
+    detector, plain, restarted = estimator(geometry, restart=0.15), estimator(geometry), []
+    for k, y in enumerate(slopes, start=1):
+        detector.update(y)
+        plain.update(y)
+        if k >= 500 and k % 100 == 0:
+            restarted += [k] if detector.estimate()["restarted"] else []
+    e, lagging = detector.estimate(), plain.estimate()
+    assert restarted == [1100] and detector.restarts == 1
+    assert abs(e["r0"] / 0.35 - 1) < 0.08 and abs(e["wind_scale"] / 1.5 - 1) < 0.10, e
+    assert abs(lagging["r0"] / 0.35 - 1) > 0.15, lagging
+    for seed, stationary in clean.items():
+        detector.reset()
+        for k, y in enumerate(with_noise(stationary, 0.1, seed), start=1):
+            detector.update(y)
+            if k >= 150 and k % 50 == 0:
+                assert not detector.estimate()["restarted"], (seed, k)
+        assert detector.restarts == 0
+
+
 # ---------------------------------------------------------------- statistical independence from the truth
 
 
@@ -254,6 +281,7 @@ def test_float32_slopes_stay_float32(geometry, clean):
     (dict(L0=-1.0), "L0"), (dict(dt=0.0), "dt"), (dict(speeds=(7.5, -1.0, 15.0)), "speeds"),
     (dict(directions_deg=(0.0, 90.0)), "directions_deg"), (dict(fractions=(0.5, 0.5, 0.5)), "fractions"),
     (dict(window=0.5), "window"), (dict(lags=2), "lags"), (dict(wind_range=(1.2, 3.0)), "wind_range"),
+    (dict(restart=-0.1), "restart"), (dict(restart=0.1, restart_window=0.5), "restart_window"),
 ])
 def test_invalid_arguments_are_named(geometry, kwargs, name):
     args = dict(L0=L0, speeds=SPEEDS, directions_deg=DIRECTIONS, fractions=FRACTIONS, dt=DT) | kwargs
@@ -424,16 +452,17 @@ def print_error_table(err, noise_levels, checkpoints) -> None:
             print(f"| {noise} | {frames} | " + " | ".join(cells) + " |")
 
 
-def tracking(geometry, windows, seeds=(0, 1, 2), frames=4000, change=1500, every=50):
+def tracking(geometry, windows, seeds=(0, 1, 2), frames=4000, change=1500, every=50, restart=0.0):
     """RMS relative errors before (1000-1500) and long after (3000-4000) a step r0 0.525 -> 0.35, wind x1.5 at
-    frame 1500 (noise 0.1), and the first frame after which the seed-mean |errors| stay under 5 % (r0), 10 % (w)."""
+    frame 1500 (noise 0.1), and the first frame after which the seed-mean |errors| stay under 5 % (r0), 10 % (w);
+    ``restart`` > 0: with the change detector (its restarts are counted)."""
     schedule = dict(at_step=change, r0=0.35, wind_scale=1.5)
     checks = np.arange(300, frames + 1, every)
     err = np.zeros((len(windows), len(seeds), len(checks), 3))
     for s, seed in enumerate(seeds):
         slopes = with_noise(open_loop_slopes(geometry, frames=frames, seed=seed, schedule=schedule), 0.1, seed)
         for w, window in enumerate(windows):
-            est, c = estimator(geometry, window=window), 0
+            est, c = estimator(geometry, window=window, restart=restart), 0
             for k, y in enumerate(slopes, start=1):
                 est.update(y)
                 if k == checks[c]:
@@ -441,6 +470,8 @@ def tracking(geometry, windows, seeds=(0, 1, 2), frames=4000, change=1500, every
                     err[w, s, c] = [e["r0"] / (0.35 if after else R0) - 1, e["noise_variance"] / 0.1 - 1,
                                     e["wind_scale"] / (1.5 if after else 1.0) - 1]
                     c = min(c + 1, len(checks) - 1)
+            if restart:
+                print(f"seed {seed}, window {window}, restart {restart}: {est.restarts} restart(s)")
     print("| window | rms r0 / noise / wind % (1000-1500) | (3000-4000) | settled by frame |")
     print("|---|---|---|---|")
     for w, window in enumerate(windows):
@@ -481,6 +512,8 @@ if __name__ == "__main__":
                           checkpoints)
     elif what == "window":
         tracking(build_geometry(8.0, 16, 10, 0.5), (250, 500, 1000, 2000, math.inf))
+    elif what == "restart":               # the 500-frame window with the change detector
+        tracking(build_geometry(8.0, 16, 10, 0.5), (500,), restart=0.15)
     elif what == "layers":                # per-layer velocities: 8 m at three noise levels and 16 m, noise 0.1
         from time import perf_counter
         for diameter, noise_levels, seeds in ((8.0, (0.01, 0.1, 1.0), SEEDS), (16.0, (0.1,), (0, 1, 2))):

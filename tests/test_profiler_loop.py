@@ -141,6 +141,28 @@ def test_bad_profiler_settings_name_the_field(tmp_path, override, field):
         load_run(tmp_path, ["profiler=estimated", override, *T4])
 
 
+def test_restart_window_must_be_shorter_than_the_window(tmp_path):
+    with pytest.raises(ConfigError, match=r"^profiler\.restart_window: must be shorter than profiler\.window \(500\)"):
+        load_run(tmp_path, ["profiler=estimated", "profiler.restart=0.1", "profiler.restart_window=500", *T4])
+
+
+def test_a_detected_change_restarts_the_statistics_and_the_layer_maps(tmp_path):
+    """A guide-star flux drop (noise 0.1 -> 1 at frame 70) on the 4 m LETKF loop with layers: the change detector
+    restarts at the first estimate after it, the layer maps start again (too few frames for a layer fit: the
+    layers last reported stay in force) and summary.json counts the restart."""
+    overrides = ["controller=letkf", "controller.members=16", *T4, "experiment=nonstationary",
+                 "atmosphere.change.at_step=70", "atmosphere.change.r0=null", "atmosphere.change.wind_scale=null",
+                 "atmosphere.change.noise_variance=1.0", "profiler.warmup=20", "profiler.interval=10",
+                 "profiler.layers=true", "profiler.restart=0.15", "profiler.restart_window=10", "profiler.window=100"]
+    _, _, _, profiler, _ = _run(tmp_path, overrides, 100)
+    restarts = [entry["frame"] for entry in profiler.history if entry.get("restarted")]
+    assert restarts == [79], profiler.history
+    assert profiler.layers.maps.frames == 100 - 80
+    assert profiler.summary()["profiler_restarts"] == 1 and profiler.last["restarts"] == 1
+    assert "layer_speeds" in profiler.last          # the layers reported before the restart
+    assert abs(profiler.last["noise_variance"] - 1.0) < 0.3, profiler.last
+
+
 def test_layers_need_a_pupil_of_six_subapertures(tmp_path):
     small = ["telescope.name=t3", "telescope.diameter=2.5", "telescope.n_subaps=5", "telescope.domains_per_side=1",
              "telescope.domain_margin=1", "telescope.domain_min_actuators=1"]
@@ -163,7 +185,7 @@ def test_tensorboard_logs_each_layer_estimate_next_to_its_truth(tmp_path):
     from aotorch.logger import RunLogger
     logger = RunLogger(str(tmp_path), burn_in=0)
     last = dict(r0=0.5, wind_scale=1.4, noise_variance=0.1, layer_speeds=[10.0, 20.0],
-                layer_directions=[1.0, 91.0], layer_fractions=[0.6, 0.4])
+                layer_directions=[1.0, 91.0], layer_fractions=[0.6, 0.4], restarts=1)
     logger.profiler(99, SimpleNamespace(last=last), dict(r0=0.525, wind_scale=1.5, noise_variance=0.1),
                     ((7.5, 12.5), (0.0, 90.0), (0.55, 0.45)))
     logger.writer.close()
@@ -175,3 +197,4 @@ def test_tensorboard_logs_each_layer_estimate_next_to_its_truth(tmp_path):
     assert value["turbulence/layer0_direction_true"] == pytest.approx(0.0)
     assert value["turbulence/layer0_fraction_estimate"] == pytest.approx(0.6)
     assert value["turbulence/wind_scale_true"] == pytest.approx(1.5)
+    assert value["turbulence/restarts"] == 1
