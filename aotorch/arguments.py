@@ -12,6 +12,13 @@ def positive(name: str, value) -> float:
     return float(value)
 
 
+def non_negative(name: str, value) -> float:
+    """``value`` as a float; ValueError unless it is a finite number >= 0."""
+    if not isinstance(value, Real) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 def integer(name: str, value, minimum: int) -> int:
     """``value`` as an int; ValueError unless it is an integer >= ``minimum``."""
     if not isinstance(value, Integral) or isinstance(value, bool) or value < minimum:

@@ -33,7 +33,7 @@ import scipy.optimize
 import scipy.sparse
 import torch
 
-from .arguments import integer, positive
+from .arguments import integer, non_negative, positive
 from .atmosphere import von_karman_covariance
 from .geometry import Geometry
 from .turbulence_model import layer_change
@@ -227,7 +227,8 @@ class TurbulenceEstimator:
         forgetting window of W frames follows a step with a lag of about W frames (the seed-mean r0
         error of a 500-frame window settles within 5 % some 850 frames after the README's step); after a restart
         the next estimates average only frames after the change. Its cost: O(p L) more work per frame.
-    restart_window : forgetting time of the short window (frames, >= 1).
+    restart_window : forgetting time of the short window (frames, >= 1; checked with ``restart`` > 0); None:
+        window / 5.
 
     Raises
     ------
@@ -243,7 +244,7 @@ class TurbulenceEstimator:
     def __init__(self, geometry: Geometry, fried: FriedModel, L0: float, speeds, directions_deg, fractions,
                  dt: float, window: float = DEFAULT_WINDOW, lags: int | None = None,
                  wind_range: tuple[float, float] = (0.05, 5.0), restart: float = 0.0,
-                 restart_window: float = 100):
+                 restart_window: float | None = None):
         if not isinstance(geometry, Geometry):
             raise ValueError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(fried, FriedModel) or fried.shape != (geometry.n_slopes, geometry.n_actuators):
@@ -267,14 +268,15 @@ class TurbulenceEstimator:
         first, second = neighbour_differences(geometry)
         self.statistics = SlopeStatistics(geometry.n_slopes, first, second, self.lags, 1.0 - 1.0 / self.window,
                                           fried.device, fried.dtype)
-        if not isinstance(restart, Real) or isinstance(restart, bool) or not 0 <= restart < math.inf:
-            raise ValueError(f"restart must be a finite relative threshold >= 0 (0: off), got {restart!r}")
-        if not isinstance(restart_window, Real) or isinstance(restart_window, bool) \
-                or not 1 <= restart_window < math.inf:
-            raise ValueError(f"restart_window must be a finite number of frames >= 1, got {restart_window!r}")
-        self.restart, self.restart_window = float(restart), float(restart_window)
-        self.short = None                                  # the short window's moments (change detection)
+        self.restart = non_negative("restart", restart)
+        self.restart_window, self.short = None, None       # the short window and its moments (change detection)
         if self.restart > 0:
+            if restart_window is None:
+                restart_window = self.window / 5
+            if not isinstance(restart_window, Real) or isinstance(restart_window, bool) \
+                    or not 1 <= restart_window < math.inf:
+                raise ValueError(f"restart_window must be a finite number of frames >= 1, got {restart_window!r}")
+            self.restart_window = float(restart_window)
             self.short = SlopeStatistics(geometry.n_slopes, first, second, self.lags, 1.0 - 1.0 / self.restart_window,
                                          fried.device, fried.dtype)
         self.restarts, self._held = 0, None
@@ -768,14 +770,13 @@ class EstimatedProfiler:
     NOISE_FLOOR = 1e-6           # rad^2: an estimated noise of 0 would make R singular
 
     def __init__(self, plant, prior, window: float, interval: int, warmup: int, tolerance: float,
-                 lags: int | None = None, layers: bool = False, restart: float = 0.0, restart_window: float = 100):
+                 lags: int | None = None, layers: bool = False, restart: float = 0.0,
+                 restart_window: float | None = None):
         self.plant, self.prior = plant, prior
         self.interval, self.warmup = integer("interval", interval, 1), integer("warmup", warmup, 1)
-        if not isinstance(tolerance, Real) or not 0 <= tolerance < math.inf:
-            raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
         if not isinstance(layers, bool):
             raise ValueError(f"layers must be true or false, got {layers!r}")
-        self.tolerance = float(tolerance)
+        self.tolerance = non_negative("tolerance", tolerance)
         self.estimator = TurbulenceEstimator(plant.geometry, plant.fried, prior.L0, prior.speeds, prior.directions,
                                              prior.fractions, prior.dt, window=window, lags=lags, restart=restart,
                                              restart_window=restart_window)

@@ -102,7 +102,7 @@ def build_profiler(run: RunConfig, system: System):
         return OracleProfiler(system.atmosphere, noise_schedule(run), run.wfs.noise_variance)
     with arguments_of("profiler", p):
         return EstimatedProfiler(system.plant, run.atmosphere.prior(), p.window, p.interval, p.warmup, p.tolerance,
-                                 p.lags, p.layers, p.restart, p.restart_window or p.window / 5)
+                                 p.lags, p.layers, p.restart, p.restart_window)
 
 
 class Built(NamedTuple):
