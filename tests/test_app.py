@@ -50,8 +50,8 @@ SHORT = ("sim.steps=50", "sim.burn_in=10")
 # of BAD_CLI as a user would (one subprocess each: one line on stderr, exit 2, nothing written); every other case
 # goes through the same parse_config / run_experiment in-process (test_bad_input_is_one_config_error_line), which
 # costs no interpreter start-up. The CLI cases cover each way an error reaches the user: a range, a type, an
-# unknown key, a cross-field check, a failure found while building (a file as the cache dir, CUDA) and Hydra's
-# own override parser (controller=null).
+# unknown key, a cross-field check, a failure found while building (a file as the cache dir, CUDA, a Riccati
+# solve that cannot converge) and Hydra's own override parser (controller=null).
 BAD_CLI = ("gain", "gain_text", "unknown_field", "burn_in", "cache_dir_file", "controller_null", "cuda",
            "kf_max_iter")
 BAD = [
@@ -81,6 +81,8 @@ BAD = [
      ("telescope.pixels_per_subap", "telescope.transmission_threshold")),
     ("kf_max_iter", ("controller=kf", "controller.max_iter=1"), ("controller.max_iter", "controller.tol")),
 ]
+BAD_SUBPROCESS = [c for c in BAD if c[0] in BAD_CLI]
+BAD_IN_PROCESS = [c for c in BAD if c[0] not in BAD_CLI]
 # Hydra rejects these itself (unknown option of a config group): non-zero exit, names the group
 HYDRA_BAD = [("telescope99m", ("telescope=99m",), "telescope"), ("controller_foo", ("controller=foo",), "controller")]
 
@@ -97,7 +99,7 @@ def jobs() -> dict[str, tuple[str, ...]]:
         "steps0_40m": ("telescope=40m", "sim.steps=0"),
         "multirun": ("-m", "controller.gain=0.3,0.5", "sim.steps=100", "sim.burn_in=10"),
     }
-    for name, overrides, _ in [c for c in BAD if c[0] in BAD_CLI] + HYDRA_BAD:
+    for name, overrides, _ in BAD_SUBPROCESS + HYDRA_BAD:
         if name == "cuda" and CUDA:
             continue
         out[name] = with_short(overrides)
@@ -221,8 +223,7 @@ def test_steps_0_at_40m_writes_the_geometry_only(app_runs):
 # ---------------------------------------------------------------------------------------------- bad input
 
 
-@pytest.mark.parametrize("name, overrides, field", [c for c in BAD if c[0] in BAD_CLI],
-                         ids=[c[0] for c in BAD if c[0] in BAD_CLI])
+@pytest.mark.parametrize("name, overrides, field", BAD_SUBPROCESS, ids=[c[0] for c in BAD_SUBPROCESS])
 def test_bad_input_fails_with_one_clear_line(app_runs, name, overrides, field):
     if name == "cuda" and CUDA:
         pytest.skip("a CUDA device is available: sim.device=cuda is valid here")
@@ -239,8 +240,7 @@ def test_bad_input_fails_with_one_clear_line(app_runs, name, overrides, field):
     assert not glob.glob(str(tmp / "run" / "events.out.tfevents.*"))
 
 
-@pytest.mark.parametrize("name, overrides, field", [c for c in BAD if c[0] not in BAD_CLI],
-                         ids=[c[0] for c in BAD if c[0] not in BAD_CLI])
+@pytest.mark.parametrize("name, overrides, field", BAD_IN_PROCESS, ids=[c[0] for c in BAD_IN_PROCESS])
 def test_bad_input_is_one_config_error_line(tmp_path, name, overrides, field):
     """What main() turns into 'aotorch: error: <line>' and exit 2: a ConfigError of one line that names the field,
     raised before anything is written."""
