@@ -3,7 +3,8 @@
     python -m aotorch.bench --telescope 40m --members 197 --device cpu --dtype float32 --solver eigh
 
 For each law it builds the real system and controller (timing the build), feeds random slopes, and times
-``controller.step`` (warm-up, then ``--repeats`` timed steps, each synchronised on CUDA) as a whole and stage by
+``controller.step`` (warm-up, then ``--repeats`` timed steps, each synchronised on CUDA, interleaved with as many
+timings of the batched analysis alone so that both medians see the same machine) as a whole and stage by
 stage (POL slopes, Fried model on the ensemble, gather to domains, Gram, square root, transform, scatter, piston
 fit, driving-noise draw, forecast, command fit), the simulated frame around it (atmosphere, DM, WFS) and the
 batched analysis alone. Next to it: the machine's batched-GEMM rate on the Gram's shapes, the cost-model floor of
@@ -110,7 +111,25 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     dev, g = plant.device, plant.geometry
     gen = torch.Generator(device=dev).manual_seed(1)
     y = torch.randn(g.n_slopes, generator=gen, device=dev, dtype=plant.dtype)
-    step_ms = _time(lambda: ctrl.step(y), dev, warmup, repeats)
+    for _ in range(warmup):
+        ctrl.step(y)
+    f, n = ctrl.forecast, g.n_actuators
+    HX = plant.fried.apply(f.X[n:])
+
+    def analysis():
+        # the analysis alone, without starting the driving-noise prefetch the step overlaps with it
+        ctrl.normals.enabled = False
+        try:
+            ctrl.transform(f.X[n:], HX, y, f.a)
+        finally:
+            ctrl.normals.enabled = True
+
+    # steps and analyses interleaved, so that both medians see the same machine (its speed drifts by up to 1.5x)
+    step_ms, analysis_ms = [], []
+    for _ in range(repeats):
+        step_ms += _time(lambda: ctrl.step(y), dev, 0, 1)
+        analysis_ms += _time(analysis, dev, 1 if not analysis_ms else 0, 1)
+    analysis_ms = statistics.median(analysis_ms)
     frame_ms = _time(lambda: _frame(system, ctrl.zeros_command()), dev, warmup, repeats)
     stages = Stages(dev)
     ctrl.stage = stages
@@ -118,9 +137,6 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     del ctrl.stage
     stages_ms = stages.per_step(repeats)
     stages_ms["simulate frame"] = statistics.median(frame_ms)
-    f, n = ctrl.forecast, g.n_actuators
-    HX = plant.fried.apply(f.X[n:])
-    analysis_ms = statistics.median(_time(lambda: ctrl.transform(f.X[n:], HX, y, f.a), dev, warmup, repeats))
     if law == "letkf":
         B, n_rows, p_rows = ctrl.n_domains, ctrl.n_max // 2, ctrl.p_max
         gather, _, _ = ctrl._layout[n]

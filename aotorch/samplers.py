@@ -14,6 +14,7 @@ import torch
 from scipy.fft import next_fast_len
 
 from .geometry import Geometry
+from .rng import NormalStream, randn
 
 CovarianceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 SAMPLER_METHODS = ("auto", "fft", "cholesky")
@@ -47,7 +48,8 @@ class CirculantSampler:
 
     On a T x T torus of pitch d the covariance c(minimum-image separation) is circulant with eigenvalues
     lambda = FFT2(c) (real, c even); e = FFT2(sqrt(lambda / T^2) (xi_1 + i xi_2)), xi iid N(0, 1), has real and
-    imaginary parts that are two independent samples of covariance circ(c) (members 2j and 2j + 1 of a draw).
+    imaginary parts that are two independent samples of covariance circ(c) (members 2j and 2j + 1 of a draw); the
+FFT is evaluated on the rows and columns of the torus that hold actuators only.
     Negative lambda (a too small torus) are clipped to 0 and :meth:`covariance` [n_act, n_act] is then the
     clipped embedding's covariance, computed exactly, never c silently.
 
@@ -80,10 +82,14 @@ class CirculantSampler:
         lam = np.clip(lam, 0.0, None)
         self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
         self._rc = geometry.actuator_rc
+        self.geometry_size = geometry.n_actuators
         real = torch.float64 if dtype == torch.float64 else torch.float32
         self._complex = torch.complex128 if real == torch.float64 else torch.complex64
         self._sqrt_lam_2 = torch.as_tensor(np.sqrt(2 * lam / self.T ** 2), device=device, dtype=real)
-        self._flat = torch.as_tensor(self._rc[:, 0] * self.T + self._rc[:, 1], device=device)
+        # the FFT is pruned to the rows / columns that hold actuators: last axis over all T rows, then the first
+        # axis only on the columns kept (fft2 computes the same axes in the same order: the same numbers)
+        self._rows, self._cols = int(self._rc[:, 0].max()) + 1, int(self._rc[:, 1].max()) + 1
+        self._flat = torch.as_tensor(self._rc[:, 0] * self._cols + self._rc[:, 1], device=device)
         self.device, self.dtype = torch.device(device), dtype
         # measured on 2 CPU cores: Cholesky draws are faster up to 16 m (877 actuators)
         self.method = method if method != "auto" else ("cholesky" if geometry.n_actuators <= 1000 else "fft")
@@ -96,8 +102,20 @@ class CirculantSampler:
         dc = (rc[:, None, 1] - rc[None, :, 1]) % self.T
         return torch.as_tensor(self._c_emb[dr, dc], device=device, dtype=dtype)
 
-    def sample(self, m: int, generator: torch.Generator) -> torch.Tensor:
-        """m independent draws of N(0, covariance) -> [n_act, m]."""
+    def normals_shape(self, m: int) -> tuple[tuple[int, ...], torch.dtype]:
+        """(shape, dtype) of the standard normals one :meth:`sample` of m members draws."""
+        if self.method == "cholesky":
+            return (self.geometry_size, m), self.dtype
+        return ((m + 1) // 2, self.T, self.T), self._complex
+
+    def prefetch(self, m: int, stream: NormalStream) -> None:
+        """Start drawing the normals of the next :meth:`sample` of m members from ``stream`` ahead."""
+        stream.prefetch(*self.normals_shape(m))
+
+    def sample(self, m: int, generator: torch.Generator | NormalStream, scale: float = 1.0) -> torch.Tensor:
+        """scale times m independent draws of N(0, covariance) -> [n_act, m] (``scale * sample(m)`` bit for bit).
+
+        ``generator``: a torch.Generator or a :class:`aotorch.rng.NormalStream` of one (the same numbers)."""
         if self.method == "cholesky":
             if self._chol is None:
                 # the factor of the covariance in the sample dtype, computed in float64
@@ -105,12 +123,15 @@ class CirculantSampler:
                 jitter = 1e-12 * float(cov.diagonal().mean())
                 eye = torch.eye(cov.shape[0], device=self.device, dtype=torch.float64)
                 self._chol = torch.linalg.cholesky(cov + jitter * eye).to(self.dtype)
-            xi = torch.randn(self._chol.shape[0], m, generator=generator, device=self.device, dtype=self.dtype)
-            return self._chol @ xi
-        h, T = (m + 1) // 2, self.T
+            xi = randn(generator, *self.normals_shape(m), self.device)
+            z = self._chol @ xi
+            return z if scale == 1.0 else torch.mul(z, scale)
+        h = (m + 1) // 2
         # complex normals with E|xi|^2 = 1 (real and imaginary parts of variance 1/2, hence sqrt(2) in
         # _sqrt_lam_2): one draw of 2 T^2 values is cheaper than two real ones
-        xi = torch.randn(h, T, T, generator=generator, device=self.device, dtype=self._complex)
-        e = torch.view_as_real(torch.fft.fft2(self._sqrt_lam_2 * xi)).reshape(h, T * T, 2)[:, self._flat]
+        xi = randn(generator, *self.normals_shape(m), self.device).mul_(self._sqrt_lam_2)
+        e = torch.fft.fft(xi, dim=-1)[..., : self._cols]
+        e = torch.fft.fft(e, dim=-2)[:, : self._rows].reshape(h, -1).index_select(1, self._flat)   # [h, n_act]
         # member 2j is the real part of field j, member 2j + 1 its imaginary part
-        return e.permute(1, 0, 2).reshape(-1, 2 * h)[:, :m].to(self.dtype).contiguous()
+        z = torch.view_as_real(e.T.contiguous()).reshape(-1, 2 * h)[:, :m].to(self.dtype)
+        return z.contiguous() if scale == 1.0 else torch.mul(z, scale)

@@ -28,6 +28,7 @@ import torch
 
 from .atmosphere import von_karman_covariance
 from .geometry import Geometry
+from .rng import NormalStream
 from .samplers import CirculantSampler, CovarianceFn
 
 DRIVING_NOISE = ("ar1", "frozen_flow")
@@ -166,9 +167,13 @@ class TurbulenceModel:
         """Q [n_act, n_act] in force (float64, CPU)."""
         return self.driving_factor * self.driving.covariance()
 
-    def sample_driving(self, m: int, generator: torch.Generator) -> torch.Tensor:
+    def prefetch_driving(self, m: int, stream: NormalStream) -> None:
+        """Start drawing the normals of the next :meth:`sample_driving` of m members from ``stream`` ahead."""
+        self.driving.prefetch(m, stream)
+
+    def sample_driving(self, m: int, generator: torch.Generator | NormalStream) -> torch.Tensor:
         """V ~ N(0, Q) [n_act, m]."""
-        return math.sqrt(self.driving_factor) * self.driving.sample(m, generator)
+        return self.driving.sample(m, generator, math.sqrt(self.driving_factor))
 
     def _scale(self, params: Mapping[str, float]) -> tuple[float, float]:
         return (params["r0"] / self.prior.r0) ** (-5.0 / 3.0), max(params["wind_scale"], 1e-6)

@@ -1,0 +1,102 @@
+"""Standard normal draws of a torch.Generator, the next block optionally drawn ahead on a worker thread.
+
+An ensemble law draws the same block of N(0, 1) numbers every frame (the driving noise V_k ~ N(0, Q): 2.6 M
+complex normals per frame at 40 m with m = 197, ~22 ms of serial random-number generation on this project's
+CPU). :meth:`NormalStream.prefetch` starts that block on a worker thread, so that it runs beside other work of
+the frame (the batched eigendecomposition, itself split over single-threaded workers), and the next
+:meth:`NormalStream.randn` of the same (shape, dtype) receives it. Every number still comes from the one
+generator in the order a serial caller draws it, so results are bit-identical with and without prefetching:
+
+- a request that matches the block drawn ahead receives it (the generator has already advanced past it);
+- any other request (another shape or dtype), a reseed or a state query first waits for the worker and puts
+  the generator back in the state it had before the block was drawn ahead, then proceeds in order.
+
+torch releases the GIL inside ``torch.randn`` and the CPU normal generator is serial (no intra-op threads), so
+the worker is one busy thread at most. It should overlap single-threaded work only: beside torch's own
+2-thread kernels on 2 cores it stalls their busy-waiting threads (measured: the small kernels of a 40 m step
+5-10x slower).
+"""
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import torch
+
+
+class NormalStream:
+    """torch.randn from ``generator``, bit for bit, with one block optionally drawn ahead (:meth:`prefetch`).
+
+    Parameters
+    ----------
+    generator : the only source of the numbers; nothing else may draw from it while this stream is in use.
+    """
+
+    def __init__(self, generator: torch.Generator):
+        self.generator = generator
+        self.device = generator.device
+        self.enabled = True                # False: prefetch() does nothing (e.g. to time a kernel without it)
+        self._pool: ThreadPoolExecutor | None = None
+        self._pending: tuple[tuple, torch.dtype, torch.Tensor, Future] | None = None   # shape, dtype, state, future
+
+    def _draw(self, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+        return torch.randn(shape, generator=self.generator, device=self.device, dtype=dtype)
+
+    def prefetch(self, shape, dtype: torch.dtype) -> None:
+        """Start drawing the next block of (shape, dtype) on the worker thread (CPU generators only: elsewhere
+        draws are asynchronous already and this does nothing); nothing when that block is already pending or
+        ``enabled`` is False."""
+        shape = tuple(shape)
+        if not self.enabled or self.device.type != "cpu":
+            return
+        if self._pending is not None:
+            if self._pending[:2] == (shape, dtype):
+                return
+            self.cancel()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="aotorch-normals")
+        state = self.generator.get_state()
+        self._pending = (shape, dtype, state, self._pool.submit(self._draw, shape, dtype))
+
+    def cancel(self) -> None:
+        """Drop the block drawn ahead, if any: wait for the worker, restore the generator to its state before."""
+        if self._pending is None:
+            return
+        _, _, state, future = self._pending
+        self._pending = None
+        future.exception()                 # waits; an error of a dropped draw does not matter
+        self.generator.set_state(state)
+
+    def randn(self, shape, dtype: torch.dtype) -> torch.Tensor:
+        """torch.randn(shape, generator=generator, dtype=dtype), bit for bit: the block drawn ahead if it matches."""
+        shape = tuple(shape)
+        if self._pending is not None and self._pending[:2] == (shape, dtype):
+            future = self._pending[3]
+            self._pending = None
+            return future.result()
+        self.cancel()
+        return self._draw(shape, dtype)
+
+    def manual_seed(self, seed: int) -> "NormalStream":
+        """Reseed the generator (after dropping any block drawn ahead)."""
+        self.cancel()
+        self.generator.manual_seed(seed)
+        return self
+
+    def get_state(self) -> torch.Tensor:
+        """The generator's state as a serial caller sees it (nothing drawn ahead)."""
+        self.cancel()
+        return self.generator.get_state()
+
+    def close(self) -> None:
+        """Drop the block drawn ahead and stop the worker."""
+        self.cancel()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+def randn(source: torch.Generator | NormalStream, shape, dtype: torch.dtype, device) -> torch.Tensor:
+    """N(0, 1) [shape] from a generator or a :class:`NormalStream` (the same numbers either way)."""
+    if isinstance(source, NormalStream):
+        return source.randn(shape, dtype)
+    return torch.randn(shape, generator=source, device=device, dtype=dtype)
