@@ -35,6 +35,7 @@ class NormalStream:
         self.generator = generator
         self.device = generator.device
         self.enabled = True                # False: prefetch() does nothing (e.g. to time a kernel without it)
+        self.served = 0                    # requests answered by a block drawn ahead
         self._pool: ThreadPoolExecutor | None = None
         self._pending: tuple[tuple, torch.dtype, torch.Tensor, Future] | None = None   # shape, dtype, state, future
 
@@ -72,6 +73,7 @@ class NormalStream:
         if self._pending is not None and self._pending[:2] == (shape, dtype):
             future = self._pending[3]
             self._pending = None
+            self.served += 1
             return future.result()
         self.cancel()
         return self._draw(shape, dtype)
