@@ -29,7 +29,7 @@ import torch
 
 from .cache import write_json_atomic
 from .config import compose, parse_config
-from .linalg import SOLVERS, analysis_flops, apply_transform, ensemble_gram, etkf_analysis, square_root
+from .linalg import SOLVERS, analysis_flops, apply_transform, ensemble_gram, etkf_analysis, inverse_sqrt, square_root
 from .metrics import residual_variance
 from .run import build_run
 from .schema import ConfigError
@@ -152,14 +152,17 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
                "transform": lambda: apply_transform(Xl, w, W)}
     kernel_ms = {k: statistics.median(_time(fn, dev, warmup, repeats)) for k, fn in kernels.items()}
     rate = gemm_gflops(B, p_rows, members, dev, plant.dtype)
-    flops = analysis_flops(B, n_rows, p_rows, members, solver, iterations=5)
+    # Newton-Schulz: the iterations this batch takes (the slowest entry sets them: the batch runs its GEMMs)
+    iterations = int(inverse_sqrt(A, None, None, 30, lower=prior)[1].max()) if solver == "newton_schulz" else 0
+    flops = analysis_flops(B, n_rows, p_rows, members, solver, iterations=iterations)
     row = {"telescope": telescope, "law": law, "members": members, "device": str(dev), "dtype": dtype,
            "solver": solver, "threads": torch.get_num_threads(), "domains": B, "n_rows": n_rows, "p_rows": p_rows,
            "domains_per_side": ctrl.cfg.domains_per_side if law == "letkf" else None,
            "build_s": build_s, "step_ms": statistics.median(step_ms), "analysis_ms": analysis_ms,
            "kernels_ms": kernel_ms, "stages_ms": stages_ms, "analysis_gflop": flops / 1e9,
            "gflops": flops / 1e6 / sum(kernel_ms.values()), "gemm_gflops": rate, "floor_ms": flops / 1e6 / rate,
-           "step_hz": 1e3 / statistics.median(step_ms), "repeats": repeats}
+           "step_hz": 1e3 / statistics.median(step_ms), "repeats": repeats,
+           "iterations": iterations if solver == "newton_schulz" else None}
     if loops:
         row.update(_domain_loops(ctrl, law, Xl, HXl, yl, r_inv, dev, max(1, min(repeats, 3))))
     row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

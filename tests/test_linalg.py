@@ -384,9 +384,35 @@ def test_analysis_flops():
     common = 2 * p * m * m + 2 * p * m + 2 * n * m * m
     assert analysis_flops(B, n, p, m) == B * (common + 11 * m**3 + 4 * m * m)
     assert analysis_flops(B, n, p, m, "cholesky") == pytest.approx(B * (common + 4 / 3 * m**3 + 2 * m * m))
-    cold = [analysis_flops(B, n, p, m, "newton_schulz", iterations=j) for j in (0, 1, 2)]
-    assert cold[1] - cold[0] == cold[2] - cold[1] == B * 6 * m**3
+    cold = [analysis_flops(B, n, p, m, "newton_schulz", iterations=j) for j in (0, 1, 2, 3)]
     assert analysis_flops(B, n, p, m, "newton_schulz", 2, warm_start=True) - cold[2] == B * 6 * m**3
+    # the Newton-Schulz line against the [m, m] products inverse_sqrt really does, j iterations forced (tol 0)
+    A = _spd(B, m, torch.Generator().manual_seed(0))
+    for j in (0, 1, 2, 3):
+        with _CountMatmul() as count:
+            _, its, _ = inverse_sqrt(A, tol=1e-300, max_iter=j, lower=0.5)
+        assert int(its.max()) == j
+        assert count.flops == cold[j] - cold[0], (j, count.flops, cold[j] - cold[0])
+
+
+class _CountMatmul(torch.overrides.TorchFunctionMode):
+    """Flops of the batched matrix products (2 r k c per [r, k] @ [k, c] entry of the batch) run inside."""
+
+    def __enter__(self):
+        self.flops = 0
+        return super().__enter__()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if func in (torch.matmul, torch.Tensor.matmul, torch.Tensor.__matmul__, torch.bmm):
+            a, b = args[0], args[1]
+            batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]).numel()
+            self.flops += 2 * batch * a.shape[-2] * a.shape[-1] * b.shape[-1]
+        return func(*args, **(kwargs or {}))
+
+
+def _spd(B, m, gen):
+    X = torch.randn(B, m, m, generator=gen, dtype=torch.float64)
+    return X @ X.mT / m + torch.eye(m, dtype=torch.float64)
 
 
 # --------------------------------------------------------------------------- DARE
