@@ -122,8 +122,11 @@ class ETKF(Controller):
         with self.stage("draw"):
             V = self.model.sample_driving(self.m, self.normals)
         with self.stage("forecast"):
-            a = self.model.a
-            return Forecast(torch.cat([a * phi + V, phi], dim=0), V, a, offset)
+            a, n = self.model.a, phi.shape[0]
+            X = phi.new_empty((2 * n, phi.shape[1]))            # [a phi + V; phi] without temporaries
+            torch.mul(phi, a, out=X[:n]).add_(V)
+            X[n:] = phi
+            return Forecast(X, V, a, offset)
 
     def analysis(self, f: Forecast, HX: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """phi_k^a [n_act, m] of the forecast ``f`` given HX [p, m], y_pol [p] (see noise localisation above), and
