@@ -18,6 +18,7 @@ the worker is one busy thread at most. It should overlap single-threaded work on
 """
 from __future__ import annotations
 
+import os
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
@@ -36,7 +37,6 @@ class NormalStream:
         self.device = generator.device
         self.enabled = True                # False: prefetch() does nothing (e.g. to time a kernel without it)
         self.served = 0                    # requests answered by a block drawn ahead
-        self._pool: ThreadPoolExecutor | None = None
         self._pending: tuple[tuple, torch.dtype, torch.Tensor, Future] | None = None   # shape, dtype, state, future
 
     def _draw(self, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
@@ -53,10 +53,8 @@ class NormalStream:
             if self._pending[:2] == (shape, dtype):
                 return
             self.cancel()
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="aotorch-normals")
         state = self.generator.get_state()
-        self._pending = (shape, dtype, state, self._pool.submit(self._draw, shape, dtype))
+        self._pending = (shape, dtype, state, _worker().submit(self._draw, shape, dtype))
 
     def cancel(self) -> None:
         """Drop the block drawn ahead, if any: wait for the worker, restore the generator to its state before."""
@@ -89,12 +87,26 @@ class NormalStream:
         self.cancel()
         return self.generator.get_state()
 
-    def close(self) -> None:
-        """Drop the block drawn ahead and stop the worker."""
-        self.cancel()
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+
+
+_WORKER: ThreadPoolExecutor | None = None
+
+
+def _worker() -> ThreadPoolExecutor:
+    """The one worker thread of every stream of the process (a law built per run in a multirun process adds none)."""
+    global _WORKER
+    if _WORKER is None:
+        _WORKER = ThreadPoolExecutor(1, thread_name_prefix="aotorch-normals")
+    return _WORKER
+
+
+def _forget_worker() -> None:
+    """A forked child has none of its parent's threads: it starts its own worker when it needs one."""
+    global _WORKER
+    _WORKER = None
+
+
+os.register_at_fork(after_in_child=_forget_worker)
 
 
 def randn(source: torch.Generator | NormalStream, shape, dtype: torch.dtype, device) -> torch.Tensor:

@@ -49,7 +49,7 @@ class CirculantSampler:
     On a T x T torus of pitch d the covariance c(minimum-image separation) is circulant with eigenvalues
     lambda = FFT2(c) (real, c even); e = FFT2(sqrt(lambda / T^2) (xi_1 + i xi_2)), xi iid N(0, 1), has real and
     imaginary parts that are two independent samples of covariance circ(c) (members 2j and 2j + 1 of a draw); the
-FFT is evaluated on the rows and columns of the torus that hold actuators only.
+    FFT is evaluated on the rows and columns of the torus that hold actuators only.
     Negative lambda (a too small torus) are clipped to 0 and :meth:`covariance` [n_act, n_act] is then the
     clipped embedding's covariance, computed exactly, never c silently.
 
@@ -82,7 +82,7 @@ FFT is evaluated on the rows and columns of the torus that hold actuators only.
         lam = np.clip(lam, 0.0, None)
         self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
         self._rc = geometry.actuator_rc
-        self.geometry_size = geometry.n_actuators
+        self.n_actuators = geometry.n_actuators
         real = torch.float64 if dtype == torch.float64 else torch.float32
         self._complex = torch.complex128 if real == torch.float64 else torch.complex64
         self._sqrt_lam_2 = torch.as_tensor(np.sqrt(2 * lam / self.T ** 2), device=device, dtype=real)
@@ -105,7 +105,7 @@ FFT is evaluated on the rows and columns of the torus that hold actuators only.
     def normals_shape(self, m: int) -> tuple[tuple[int, ...], torch.dtype]:
         """(shape, dtype) of the standard normals one :meth:`sample` of m members draws."""
         if self.method == "cholesky":
-            return (self.geometry_size, m), self.dtype
+            return (self.n_actuators, m), self.dtype
         return ((m + 1) // 2, self.T, self.T), self._complex
 
     def prefetch(self, m: int, stream: NormalStream) -> None:

@@ -58,7 +58,7 @@ def test_other_requests_put_the_generator_back():
     s.prefetch((6,), F64)
     s.manual_seed(7)
     assert torch.equal(s.randn((9,), F64), ref[0])
-    s.close()
+    s.cancel()
 
 
 def test_disabled_and_failed_prefetch_draw_nothing_ahead():
@@ -124,3 +124,21 @@ def test_ensemble_law_identical_with_and_without_prefetch(cache_dir):
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(*commands)
+
+
+def test_a_forked_child_draws_with_its_own_worker():
+    """After fork the parent's worker thread does not exist in the child: the child's prefetch must still run."""
+    import multiprocessing as mp
+    s = NormalStream(torch.Generator().manual_seed(1))
+    s.prefetch((3,), F64)
+    s.randn((3,), F64)                           # the parent's worker exists now
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        child = pool.apply_async(_draw_in_child).get(timeout=60)
+    assert torch.equal(child, serial(2, [((5,), F64)])[0])
+
+
+def _draw_in_child():
+    s = NormalStream(torch.Generator().manual_seed(2))
+    s.prefetch((5,), F64)
+    return s.randn((5,), F64)
