@@ -82,7 +82,6 @@ class CirculantSampler:
         lam = np.clip(lam, 0.0, None)
         self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
         self._rc = geometry.actuator_rc
-        self.n_actuators = geometry.n_actuators
         real = torch.float64 if dtype == torch.float64 else torch.float32
         self._complex = torch.complex128 if real == torch.float64 else torch.complex64
         self._sqrt_lam_2 = torch.as_tensor(np.sqrt(2 * lam / self.T ** 2), device=device, dtype=real)
@@ -105,7 +104,7 @@ class CirculantSampler:
     def normals_shape(self, m: int) -> tuple[tuple[int, ...], torch.dtype]:
         """(shape, dtype) of the standard normals one :meth:`sample` of m members draws."""
         if self.method == "cholesky":
-            return (self.n_actuators, m), self.dtype
+            return (len(self._rc), m), self.dtype
         return ((m + 1) // 2, self.T, self.T), self._complex
 
     def prefetch(self, m: int, stream: NormalStream) -> None:
