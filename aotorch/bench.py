@@ -29,7 +29,15 @@ import torch
 
 from .cache import write_json_atomic
 from .config import compose, parse_config
-from .linalg import SOLVERS, analysis_flops, apply_transform, ensemble_gram, etkf_analysis, inverse_sqrt, square_root
+from .linalg import (
+    SOLVERS,
+    analysis_flops,
+    apply_transform,
+    ensemble_gram,
+    etkf_analysis,
+    newton_schulz_root,
+    square_root,
+)
 from .metrics import residual_variance
 from .run import build_run
 from .schema import ConfigError
@@ -153,7 +161,7 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     kernel_ms = {k: statistics.median(_time(fn, dev, warmup, repeats)) for k, fn in kernels.items()}
     rate = gemm_gflops(B, p_rows, members, dev, plant.dtype)
     # Newton-Schulz: the iterations this batch takes (the slowest entry sets them: the batch runs its GEMMs)
-    iterations = int(inverse_sqrt(A, None, None, 30, lower=prior)[1].max()) if solver == "newton_schulz" else 0
+    iterations = int(newton_schulz_root(A, prior)[1].max()) if solver == "newton_schulz" else 0
     flops = analysis_flops(B, n_rows, p_rows, members, solver, iterations=iterations)
     row = {"telescope": telescope, "law": law, "members": members, "device": str(dev), "dtype": dtype,
            "solver": solver, "threads": torch.get_num_threads(), "domains": B, "n_rows": n_rows, "p_rows": p_rows,

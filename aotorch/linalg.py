@@ -29,11 +29,13 @@ __all__ = [
     "etkf_weights",
     "etkf_analysis",
     "inverse_sqrt",
+    "newton_schulz_root",
     "solve_filter_dare",
     "kalman_gain",
 ]
 
 SOLVERS = ("eigh", "cholesky", "newton_schulz")
+NEWTON_SCHULZ_MAX_ITER = 30        # the iteration cap of every Newton-Schulz entry point
 
 
 class RiccatiError(RuntimeError):
@@ -97,7 +99,7 @@ def inverse_sqrt(
     A: torch.Tensor,
     warm_start: torch.Tensor | None = None,
     tol: float | None = None,
-    max_iter: int = 30,
+    max_iter: int = NEWTON_SCHULZ_MAX_ITER,
     lower: float | torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """An inverse square root S of SPD matrices (S^T A S = I) by GEMMs only.
@@ -236,7 +238,7 @@ def etkf_weights(
     solver: str = "eigh",
     warm_start: torch.Tensor | None = None,
     tol: float | None = None,
-    max_iter: int = 30,
+    max_iter: int = NEWTON_SCHULZ_MAX_ITER,
     workers: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Ensemble-space ETKF weights (Hunt et al. 2007, eqs. 20-24).
@@ -385,7 +387,8 @@ def ensemble_gram(HXf: torch.Tensor, y: torch.Tensor, r_inv: torch.Tensor,
 
 
 def square_root(A: torch.Tensor, Cd: torch.Tensor, prior: float | torch.Tensor, *, solver: str = "eigh",
-                warm_start: torch.Tensor | None = None, tol: float | None = None, max_iter: int = 30,
+                warm_start: torch.Tensor | None = None, tol: float | None = None,
+                max_iter: int = NEWTON_SCHULZ_MAX_ITER,
                 workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(w [..., m], W [..., m, m]) of :func:`etkf_weights` from its Gram stage (A, Cd) and prior = (m - 1) / rho,
     by ``solver`` (no checks)."""
@@ -435,23 +438,30 @@ def _cholesky_weights(A, Cd, k):
     return w, math.sqrt(k) * W.reshape(A.shape)
 
 
-def _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers):
-    """W = sqrt(k) S, w = S S^T Cd with S^T A S = I from :func:`inverse_sqrt`; eigh where it fails.
+def newton_schulz_root(A: torch.Tensor, prior: float | torch.Tensor, warm_start: torch.Tensor | None = None,
+                       tol: float | None = None, max_iter: int = NEWTON_SCHULZ_MAX_ITER
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """S [..., m, m] with S^T A S = I for the ensemble transform's A = (m - 1) / rho I + Y'^T R^-1 Y', by
+    :func:`inverse_sqrt` started as the ``newton_schulz`` solver starts it; (S, iterations, converged) as there.
 
-    ``prior`` = k / rho (a float or a batch-shaped tensor) is lambda_min(A), on the eigenvector 1
-    (C Y' >= 0 and C Y' 1 = 0).
+    Cold (``warm_start`` None): the known lambda_min(A) = prior = (m - 1) / rho (a float or a batch-shaped
+    tensor; on the eigenvector 1, since Y'^T R^-1 Y' >= 0 and Y' 1 = 0) sets the step scaling.  Warm, from a
+    previous W [..., m, m]: X = W / sqrt(m - 1), X0 = P X P + prior^-1/2 1 1^T / m (P the centring projector),
+    so that 1 is an eigenvector of X0 and X0^T with A^-1/2's eigenvalue, S 1 = X0 1 and the mean stays
+    preserved whatever the warm start holds.
     """
-    m = A.shape[-1]
     if warm_start is None:
-        # the known lambda_min sets the step scaling of inverse_sqrt (fewer iterations)
-        S, _, converged = inverse_sqrt(A, None, tol, max_iter, lower=prior)
-    else:
-        X = warm_start / math.sqrt(k)
-        # X0 = P X P + prior^-1/2 1 1^T / m: 1 becomes an eigenvector of X0 and X0^T with A^-1/2's
-        # eigenvalue, so S 1 = X0 1 and the mean stays preserved whatever the warm start holds.
-        X0 = X - X.mean(dim=-2, keepdim=True) - X.mean(dim=-1, keepdim=True) + X.mean(dim=(-2, -1), keepdim=True)
-        root = 1 / math.sqrt(prior) if isinstance(prior, float) else prior.rsqrt()[..., None, None]
-        S, _, converged = inverse_sqrt(A, X0 + root / m, tol, max_iter)
+        return inverse_sqrt(A, None, tol, max_iter, lower=prior)
+    m = A.shape[-1]
+    X = warm_start / math.sqrt(m - 1)
+    X0 = X - X.mean(dim=-2, keepdim=True) - X.mean(dim=-1, keepdim=True) + X.mean(dim=(-2, -1), keepdim=True)
+    root = 1 / math.sqrt(prior) if isinstance(prior, float) else prior.rsqrt()[..., None, None]
+    return inverse_sqrt(A, X0 + root / m, tol, max_iter)
+
+
+def _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers):
+    """W = sqrt(k) S, w = S S^T Cd with S^T A S = I from :func:`newton_schulz_root`; eigh where it fails."""
+    S, _, converged = newton_schulz_root(A, prior, warm_start, tol, max_iter)
     failed = ~converged
     if bool(failed.any()):
         idx = failed.nonzero(as_tuple=True)
@@ -473,7 +483,7 @@ def etkf_analysis(
     solver: str = "eigh",
     warm_start: torch.Tensor | None = None,
     tol: float | None = None,
-    max_iter: int = 30,
+    max_iter: int = NEWTON_SCHULZ_MAX_ITER,
     workers: int | None = None,
     return_transform: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:

@@ -14,6 +14,7 @@ from aotorch.linalg import (
     etkf_weights,
     inverse_sqrt,
     kalman_gain,
+    newton_schulz_root,
     solve_filter_dare,
 )
 
@@ -262,6 +263,30 @@ def test_inverse_sqrt_lower_bound_scaling():
         S, _, converged = inverse_sqrt(A, lower=lower)
         assert converged.all()
         torch.testing.assert_close(S, exact, rtol=1e-12, atol=1e-13)
+
+
+def test_newton_schulz_root_is_the_solvers_start():
+    # the root the bench counts iterations of is the solver's: W = sqrt(m - 1) S, cold (lambda_min = prior
+    # scaling) and warm, and S^T A S = I against the oracle A
+    Xf, H, y, r_inv, _ = _spd_problem(23)
+    HXf = H @ Xf
+    A = torch.tensor(_precision(HXf, r_inv, 1.3))
+    prior = 7 / 1.3
+    eye = torch.eye(8, dtype=torch.float64).expand_as(A)
+    S, cold, converged = newton_schulz_root(A, prior)
+    _, plain, _ = inverse_sqrt(A)
+    assert converged.all() and (cold < plain).all()
+    torch.testing.assert_close(S.mT @ A @ S, eye, rtol=0, atol=1e-12)
+    _, W = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz")
+    torch.testing.assert_close(W, np.sqrt(7) * S, rtol=1e-10, atol=1e-12)   # A: the oracle vs the solver Gram
+    noise = torch.randn(HXf.shape, generator=torch.Generator().manual_seed(2), dtype=HXf.dtype)
+    _, W_prev = etkf_weights(HXf + 0.05 * noise, y, r_inv, inflation=1.3)
+    Sw, warm, converged = newton_schulz_root(A, prior, warm_start=W_prev)
+    assert converged.all() and (warm < cold).all()
+    assert (Sw - S).abs().max() > 1e-6            # another root than the cold start's
+    torch.testing.assert_close(Sw.mT @ A @ Sw, eye, rtol=0, atol=1e-12)
+    _, Ww = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz", warm_start=W_prev)
+    torch.testing.assert_close(Ww, np.sqrt(7) * Sw, rtol=1e-10, atol=1e-12)
 
 
 def test_inverse_sqrt_warm_start_from_perturbed_matrix():
