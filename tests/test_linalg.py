@@ -389,16 +389,37 @@ def test_threaded_eigh_equals_single_call(monkeypatch):
         seen = []
         eigh = torch.linalg.eigh
 
-        def spy(a):
+        def spy(a, **kwargs):
             seen.append(torch.get_num_threads())
-            return eigh(a)
+            return eigh(a, **kwargs)
 
         monkeypatch.setattr(torch.linalg, "eigh", spy)
         torch.set_num_threads(2)  # restored after the section (the workers compute on one thread)
         batched_eigh(A, 2)
-        assert seen == [1, 1] and torch.get_num_threads() == 2
+        assert seen == [1] * 7 and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("workers", [2, 3])
+def test_threaded_eigh_is_the_chunk_calls_bit_for_bit(dtype, workers):
+    # at the LETKF's sizes LAPACK's bits depend on where a matrix lies (its address modulo 64 bytes): each matrix,
+    # whichever thread takes it, must come out as in the one-thread call on its contiguous chunk
+    X = torch.randn(25, 197, 240, generator=torch.Generator().manual_seed(5), dtype=dtype)
+    A = X @ X.mT / 240 + torch.eye(197, dtype=dtype)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        parts = [torch.linalg.eigh(chunk) for chunk in A.tensor_split(workers)]
+        alone = [torch.linalg.eigh(a)[1] for a in A]
+    finally:
+        torch.set_num_threads(threads)
+    d0, V0 = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    assert sum(not torch.equal(v, v0) for v, v0 in zip(alone, V0)) > 0     # the placement matters here
+    d, V = batched_eigh(A, workers)
+    assert torch.equal(d, d0) and torch.equal(V, V0) and V.stride() == V0.stride()
+    torch.testing.assert_close(V @ torch.diag_embed(d) @ V.mT, A, rtol=0, atol=1e-4 if dtype == torch.float32 else 1e-12)
 
 
 # ------------------------------------------------------------- cost model
