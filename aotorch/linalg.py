@@ -61,17 +61,18 @@ def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Ten
 
         A = V diag(d) V^T,   d ascending
 
-    ``torch.linalg.eigh`` (which reads the lower triangle) on the whole batch when ``workers``
-    is None.  With ``workers`` = t the result is that of t calls of ``torch.linalg.eigh`` with one LAPACK
-    thread on the t contiguous chunks of the flattened batch (``tensor_split``), bit for bit, but the
-    matrices are handed out one at a time to t Python threads, each taking the next as soon as it is free
-    (so that a thread slowed by other work of the process, e.g. the driving-noise draw, takes fewer).
-    Each matrix is solved into its slot of its chunk's batched column-major result, whose address modulo
-    64 bytes is what LAPACK's kernels depend on: solved elsewhere (e.g. alone), 51 of 69 random SPD
-    197 x 197 float32 matrices come out different in the last bits.  ``torch.set_num_threads(1)`` holds for the whole parallel section and the
-    previous count is restored after it.  The count is process-global, so other Python threads computing
-    with torch meanwhile run on one thread too.  CPU tensors only: on another device the batch goes to one
-    call.
+    ``torch.linalg.eigh`` (which reads the lower triangle) on the whole batch when ``workers`` is None.
+
+    With ``workers`` = t the result is that of t calls of ``torch.linalg.eigh`` with one LAPACK thread on
+    the t contiguous chunks of the flattened batch (``tensor_split``), bit for bit, but the matrices are
+    handed out one at a time to t Python threads, each taking the next as soon as it is free (a thread
+    slowed by other work of the process, e.g. the driving-noise draw, takes fewer).  Each matrix is solved
+    into its slot of its chunk's batched column-major result, whose address modulo 64 bytes is what
+    LAPACK's kernels depend on: solved elsewhere (e.g. alone), 51 of 69 random SPD 197 x 197 float32
+    matrices come out different in the last bits.  ``torch.set_num_threads(1)`` holds for the whole
+    parallel section and the previous count is restored after it.  The count is process-global, so other
+    Python threads computing with torch meanwhile run on one thread too.  CPU tensors only: on another
+    device the batch goes to one call.
 
     Parameters
     ----------

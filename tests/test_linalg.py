@@ -419,7 +419,8 @@ def test_threaded_eigh_is_the_chunk_calls_bit_for_bit(dtype, workers):
     assert sum(not torch.equal(v, v0) for v, v0 in zip(alone, V0)) > 0     # the placement matters here
     d, V = batched_eigh(A, workers)
     assert torch.equal(d, d0) and torch.equal(V, V0) and V.stride() == V0.stride()
-    torch.testing.assert_close(V @ torch.diag_embed(d) @ V.mT, A, rtol=0, atol=1e-4 if dtype == torch.float32 else 1e-12)
+    atol = 1e-4 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(V @ torch.diag_embed(d) @ V.mT, A, rtol=0, atol=atol)
 
 
 # ------------------------------------------------------------- cost model
