@@ -10,7 +10,8 @@ fit, driving-noise draw, forecast, command fit), the simulated frame around it (
 batched analysis alone. Next to it: the machine's batched-GEMM rate on the Gram's shapes, the cost-model floor of
 the analysis at that rate (:func:`aotorch.linalg.analysis_flops`), and the same analysis as a Python loop over
 domains in torch and in numpy / scipy (what a user would otherwise write), with the speed-ups. Medians of the
-timed repeats; ratios are within one run. Results print as markdown tables and, with ``--json``, to a file.
+timed repeats (stage times: means over the staged steps); ratios are within one run. Results print as markdown
+tables and, with ``--json``, to a file.
 """
 from __future__ import annotations
 
@@ -154,9 +155,10 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
         Xl, HXl, yl, r_inv = f.X[n:][None], HX[None], y[None], ctrl.r_inv[None]
     prior = (members - 1) / ctrl.cfg.inflation
     A, Cd = ensemble_gram(HXl, yl, r_inv, prior)
-    w, W = square_root(A, Cd, prior, solver=solver)
+    workers = ctrl.eigh_workers(A.shape[:-2].numel())      # the square root on the law's own path
+    w, W = square_root(A, Cd, prior, solver=solver, workers=workers)
     kernels = {"gram": lambda: ensemble_gram(HXl, yl, r_inv, prior),
-               "sqrt": lambda: square_root(A, Cd, prior, solver=solver),
+               "sqrt": lambda: square_root(A, Cd, prior, solver=solver, workers=workers),
                "transform": lambda: apply_transform(Xl, w, W)}
     kernel_ms = {k: statistics.median(_time(fn, dev, warmup, repeats)) for k, fn in kernels.items()}
     rate = gemm_gflops(B, p_rows, members, dev, plant.dtype)

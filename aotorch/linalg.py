@@ -61,7 +61,8 @@ def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Ten
 
         A = V diag(d) V^T,   d ascending
 
-    ``torch.linalg.eigh`` (which reads the lower triangle) on the whole batch when ``workers`` is None.
+    ``torch.linalg.eigh`` (which reads the lower triangle) on the whole batch when ``workers`` is None or
+    the batch holds fewer than two matrices.
 
     With ``workers`` = t the result is that of t calls of ``torch.linalg.eigh`` with one LAPACK thread on
     the t contiguous chunks of the flattened batch (``tensor_split``), bit for bit, but the matrices are
@@ -87,16 +88,21 @@ def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Ten
     _check_workers(workers)
     batch = A.shape[:-2]
     flat = A.reshape(-1, *A.shape[-2:])
-    if workers is None or A.device.type != "cpu" or flat.shape[0] == 0:
+    if workers is None or A.device.type != "cpu" or flat.shape[0] < 2:
         return torch.linalg.eigh(A)
     m = flat.shape[-1]
     sizes = [chunk.shape[0] for chunk in flat.tensor_split(min(workers, flat.shape[0]))]
     slots = [(c, j) for c, size in enumerate(sizes) for j in range(size)]      # matrix -> (chunk, index in it)
-    d_parts = [flat.new_empty(size, m) for size in sizes]
+    real = flat.real.dtype if flat.is_complex() else flat.dtype                 # eigenvalues are real
+    d_parts = [flat.new_empty(size, m, dtype=real) for size in sizes]
     V_parts = [flat.new_empty(size, m, m).mT for size in sizes]                 # batched column-major, as eigh's
     order = itertools.count()                                                   # next() is atomic under the GIL
 
     def solve() -> None:
+        # A new thread takes the process's thread count (1, set below) for OpenMP and MKL at its first
+        # torch.get_num_threads(); eigh calls it only to copy more than 32768 elements, so without this call
+        # matrices up to 181 x 181 would be solved on LAPACK's default thread count (tests/test_linalg.py)
+        torch.get_num_threads()
         while (g := next(order)) < len(slots):
             c, j = slots[g]
             torch.linalg.eigh(flat[g], out=(d_parts[c][j], V_parts[c][j]))
@@ -138,7 +144,7 @@ def inverse_sqrt(
     at most 1 for 0 < t < 3.  So for every SPD A, nonsingular X0 and alpha_j in [1, 3) the
     iteration converges, quadratically at the end.  alpha_j only sets the speed: with a lower
     bound ``lower`` <= lambda_min(X0^T A X0), the spectrum of Z_j Y_j lies in [l_j, 1],
-    l_0 = lower / c, and
+    l_0 = lower / c (taken as at least the dtype's eps: a bound of 0 would give alpha = 3), and
 
         alpha_j = 3 / (1 + sqrt(l_j) + l_j),    l_{j+1} = g(alpha_j l_j)
 
@@ -200,7 +206,8 @@ def inverse_sqrt(
         if low is None:
             alpha = gain = 1.0
         else:
-            sl = low.clamp(0, 1).sqrt()
+            low = low.clamp(torch.finfo(A.dtype).eps, 1)   # l_j > 0 keeps alpha_j < 3 (3 maps t = 1 to 0)
+            sl = low.sqrt()
             alpha = 3 / (1 + sl + sl * sl)
             gain = alpha.sqrt()
             t = alpha * low

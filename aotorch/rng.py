@@ -19,6 +19,7 @@ the worker is one busy thread at most. It should overlap single-threaded work on
 from __future__ import annotations
 
 import os
+import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
@@ -29,7 +30,9 @@ class NormalStream:
 
     Parameters
     ----------
-    generator : the only source of the numbers; nothing else may draw from it while this stream is in use.
+    generator : the only source of the numbers; nothing else may draw from it while this stream is in use. A
+        child forked while a block was being drawn ahead goes on with a new generator in the same state
+        (``stream.generator``).
     """
 
     def __init__(self, generator: torch.Generator):
@@ -38,6 +41,7 @@ class NormalStream:
         self.enabled = True                # False: prefetch() does nothing (e.g. to time a kernel without it)
         self.served = 0                    # requests answered by a block drawn ahead
         self._pending: tuple[tuple, torch.dtype, torch.Tensor, Future] | None = None   # shape, dtype, state, future
+        _STREAMS.add(self)
 
     def _draw(self, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
         return torch.randn(shape, generator=self.generator, device=self.device, dtype=dtype)
@@ -61,18 +65,18 @@ class NormalStream:
         if self._pending is None:
             return
         _, _, state, future = self._pending
-        self._pending = None
         future.exception()                 # waits; an error of a dropped draw does not matter
+        self._pending = None               # (only now: interrupted while waiting, the block is still pending)
         self.generator.set_state(state)
 
     def randn(self, shape, dtype: torch.dtype) -> torch.Tensor:
         """torch.randn(shape, generator=generator, dtype=dtype), bit for bit: the block drawn ahead if it matches."""
         shape = tuple(shape)
         if self._pending is not None and self._pending[:2] == (shape, dtype):
-            future = self._pending[3]
+            block = self._pending[3].result()   # a failed draw raises here and stays pending (cancel restores)
             self._pending = None
             self.served += 1
-            return future.result()
+            return block
         self.cancel()
         return self._draw(shape, dtype)
 
@@ -87,9 +91,21 @@ class NormalStream:
         self.cancel()
         return self.generator.get_state()
 
+    def _forked(self) -> None:
+        """In a forked child, whose copy of the parent's worker thread does not exist: drop the block it was
+        drawing, and go on with a new generator in the state before it (the old one's lock may be held for ever
+        by the thread that is not there)."""
+        if self._pending is None:
+            return
+        state = self._pending[2]
+        self._pending = None
+        self.generator = torch.Generator(device=self.device)
+        self.generator.set_state(state)
+
 
 
 _WORKER: ThreadPoolExecutor | None = None
+_STREAMS: weakref.WeakSet[NormalStream] = weakref.WeakSet()     # every live stream, for the fork hook
 
 
 def _worker() -> ThreadPoolExecutor:
@@ -101,9 +117,12 @@ def _worker() -> ThreadPoolExecutor:
 
 
 def _forget_worker() -> None:
-    """A forked child has none of its parent's threads: it starts its own worker when it needs one."""
+    """A forked child has none of its parent's threads: it starts its own worker when it needs one, and a block
+    the parent's worker was drawing at the fork is dropped (:meth:`NormalStream._forked`)."""
     global _WORKER
     _WORKER = None
+    for stream in list(_STREAMS):
+        stream._forked()
 
 
 os.register_at_fork(after_in_child=_forget_worker)

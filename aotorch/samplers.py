@@ -86,7 +86,8 @@ class CirculantSampler:
         self._complex = torch.complex128 if real == torch.float64 else torch.complex64
         self._sqrt_lam_2 = torch.as_tensor(np.sqrt(2 * lam / self.T ** 2), device=device, dtype=real)
         # the FFT is pruned to the rows / columns that hold actuators: last axis over all T rows, then the first
-        # axis only on the columns kept (fft2 computes the same axes in the same order: the same numbers)
+        # axis only on the columns kept (fft2 computes the same axes in the same order: the same numbers at the
+        # project's tori, T = 125 and 162, checked bit for bit; within rounding at others, e.g. complex128 T = 48)
         self._rows, self._cols = int(self._rc[:, 0].max()) + 1, int(self._rc[:, 1].max()) + 1
         self._flat = torch.as_tensor(self._rc[:, 0] * self._cols + self._rc[:, 1], device=device)
         self.device, self.dtype = torch.device(device), dtype
@@ -117,7 +118,7 @@ class CirculantSampler:
         ``generator``: a torch.Generator or a :class:`aotorch.rng.NormalStream` of one (the same numbers)."""
         if self.method == "cholesky":
             if self._chol is None:
-                # the factor of the covariance in the sample dtype, computed in float64
+                # the covariance rounded to the sample dtype, factorised in float64, the factor rounded back
                 cov = self.covariance(self.dtype, self.device).double()
                 jitter = 1e-12 * float(cov.diagonal().mean())
                 eye = torch.eye(cov.shape[0], device=self.device, dtype=torch.float64)

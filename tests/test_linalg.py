@@ -423,6 +423,60 @@ def test_threaded_eigh_is_the_chunk_calls_bit_for_bit(dtype, workers):
     torch.testing.assert_close(V @ torch.diag_embed(d) @ V.mT, A, rtol=0, atol=atol)
 
 
+def _thread_counters():
+    """(MKL's, OpenMP's) max threads of the calling thread, read without torch (whose get_num_threads would itself
+    set them); None where this torch build has no MKL / libgomp to ask."""
+    import ctypes
+    import os
+    lib = os.path.join(os.path.dirname(torch.__file__), "lib")
+    try:
+        mkl = ctypes.CDLL(os.path.join(lib, "libtorch_cpu.so")).mkl_get_max_threads
+        omp = ctypes.CDLL(os.path.join(lib, "libgomp.so.1")).omp_get_max_threads
+    except (OSError, AttributeError):
+        return None
+    return lambda: (mkl(), omp())
+
+
+def test_eigh_workers_run_one_lapack_thread_at_every_size(monkeypatch):
+    # A worker thread takes torch's thread count only at its first torch.get_num_threads(); eigh calls it only to
+    # copy more than 32768 elements, so small matrices ran on MKL's default count (2 here, 4 threads on 2 cores)
+    from threadpoolctl import threadpool_limits
+    counters = _thread_counters()
+    if counters is None:
+        pytest.skip("no MKL / libgomp in this torch build to read the thread counts from")
+    seen = []
+    eigh = torch.linalg.eigh
+
+    def spy(a, **kwargs):
+        seen.append(counters())
+        return eigh(a, **kwargs)
+
+    threads = torch.get_num_threads()
+    monkeypatch.setattr(torch.linalg, "eigh", spy)
+    try:
+        with threadpool_limits(limits=2):        # the session's limit of 1 (conftest) would hide it
+            torch.set_num_threads(2)
+            for m in (30, 64, 197):
+                A = torch.randn(4, m, m, dtype=torch.float64)
+                batched_eigh(A @ A.mT + torch.eye(m, dtype=torch.float64), 2)
+    finally:
+        torch.set_num_threads(threads)
+    assert len(seen) == 12 and set(seen) == {(1, 1)}
+
+
+def test_threaded_eigh_single_matrix_and_complex_input():
+    A = torch.randn(1, 40, 40, dtype=torch.float64)
+    A = A @ A.mT + torch.eye(40, dtype=torch.float64)
+    d0, V0 = torch.linalg.eigh(A)
+    d, V = batched_eigh(A, 2)                    # one matrix: one call on the caller's threads
+    assert torch.equal(d, d0) and torch.equal(V, V0)
+    B = torch.randn(3, 20, 20, dtype=torch.complex128)
+    B = B @ B.mH + torch.eye(20, dtype=torch.complex128)
+    d, V = batched_eigh(B, 2)                    # Hermitian: real eigenvalues
+    assert d.dtype == torch.float64
+    torch.testing.assert_close(V @ torch.diag_embed(d).to(V.dtype) @ V.mH, B, rtol=0, atol=1e-10)
+
+
 # ------------------------------------------------------------- cost model
 
 

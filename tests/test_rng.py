@@ -142,3 +142,30 @@ def _draw_in_child():
     s = NormalStream(torch.Generator().manual_seed(2))
     s.prefetch((5,), F64)
     return s.randn((5,), F64)
+
+
+def test_a_child_forked_while_a_block_is_drawn_ahead_gets_the_serial_numbers():
+    """Forked while the parent's worker draws a block: that worker does not exist in the child, whose stream must
+    neither wait for it for ever (it did) nor lose the block's numbers."""
+    import multiprocessing as mp
+    global _FORKED_STREAM, _FORKED_GENERATOR
+    s = _FORKED_STREAM = NormalStream(torch.Generator().manual_seed(4))
+    _FORKED_GENERATOR = s.generator
+    s.prefetch(BIG, F32)                         # ~70 ms of drawing: the pool's fork lands while it runs
+    with mp.get_context("fork").Pool(1) as pool:
+        child, pending, replaced = pool.apply_async(_draw_after_fork).get(timeout=60)
+    assert not pending and replaced
+    expected = serial(4, [(BIG, F32), ((3,), F64)])
+    assert torch.equal(child[0], expected[0]) and torch.equal(child[1], expected[1])
+    assert torch.equal(s.randn(BIG, F32), expected[0])        # the parent still receives its block
+    _FORKED_STREAM = _FORKED_GENERATOR = None
+
+
+BIG = (16_000_000,)
+_FORKED_STREAM = _FORKED_GENERATOR = None
+
+
+def _draw_after_fork():
+    s = _FORKED_STREAM                           # the parent's stream, as the fork copied it
+    pending, replaced = s._pending is not None, s.generator is not _FORKED_GENERATOR
+    return (s.randn(BIG, F32), s.randn((3,), F64)), pending, replaced

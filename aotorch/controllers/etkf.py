@@ -153,7 +153,7 @@ class ETKF(Controller):
         with self.stage("gram"):
             A, Cd = ensemble_gram(HXf, y, r_inv, prior)
         with self.stage("sqrt"):
-            workers = self.eigh_workers()
+            workers = self.eigh_workers(A.shape[:-2].numel())
             if workers is not None and self.cfg.solver == "eigh":
                 # the frame's driving-noise normals (serial generator) run beside the single-threaded eigh
                 # workers instead of after them; the same numbers (aotorch.rng.NormalStream)
@@ -162,12 +162,13 @@ class ETKF(Controller):
         with self.stage("transform"):
             return apply_transform(Xf, w, W)
 
-    def eigh_workers(self) -> int | None:
-        """On a CPU with t > 1 torch threads the batch of eigendecompositions is split over t threads of one LAPACK
-        thread each (:func:`aotorch.linalg.batched_eigh`): measured 1.3-1.5x faster than threading inside each
-        197 x 197 solve on 2 cores (README); None elsewhere."""
+    def eigh_workers(self, batch: int) -> int | None:
+        """On a CPU with t > 1 torch threads a batch of ``batch`` >= 2 eigendecompositions is spread over t threads
+        of one LAPACK thread each (:func:`aotorch.linalg.batched_eigh`): measured 1.3-1.5x faster than threading
+        inside each 197 x 197 solve on 2 cores (README); None elsewhere (one matrix, the global ETKF's, is solved
+        on all threads, and its driving noise is drawn in line: beside 2-thread kernels a prefetch stalls them)."""
         threads = torch.get_num_threads()
-        return threads if self.plant.device.type == "cpu" and threads > 1 else None
+        return threads if self.plant.device.type == "cpu" and threads > 1 and batch > 1 else None
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act
