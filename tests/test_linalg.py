@@ -259,7 +259,7 @@ def test_inverse_sqrt_lower_bound_scaling():
     assert converged.all() and (scaled < plain).all()
     torch.testing.assert_close(S, exact, rtol=1e-12, atol=1e-13)
     # a wrong bound only changes the speed: alpha_j in [1, 3) keeps the iteration convergent
-    for lower in (1e-6, torch.tensor([0.1, 50.0, 1e4, 7.0], dtype=torch.float64)):
+    for lower in (1e-6, 0.0, torch.tensor([0.1, 50.0, 1e4, 7.0], dtype=torch.float64)):   # 0: alpha = 3 before
         S, _, converged = inverse_sqrt(A, lower=lower)
         assert converged.all()
         torch.testing.assert_close(S, exact, rtol=1e-12, atol=1e-13)
