@@ -103,7 +103,6 @@ class NormalStream:
         self.generator.set_state(state)
 
 
-
 _WORKER: ThreadPoolExecutor | None = None
 _STREAMS: weakref.WeakSet[NormalStream] = weakref.WeakSet()     # every live stream, for the fork hook
 
