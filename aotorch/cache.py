@@ -128,6 +128,24 @@ def announced(message: str, compute: Callable[[], Any]) -> Callable[[], Any]:
     return run
 
 
+USER_CACHE = "user"                # sim.cache_dir's default: the per-user cache folder below
+USER_CACHE_DOC = "$AOTORCH_CACHE_DIR, else $XDG_CACHE_HOME/aotorch, else ~/.cache/aotorch"
+
+
+def cache_directory(setting: str | None) -> str | None:
+    """The folder of ``sim.cache_dir``: None (no cache), ``"user"`` (the one per-user folder, shared by the CLI,
+    the API and every working directory: $AOTORCH_CACHE_DIR, else $XDG_CACHE_HOME/aotorch, else ~/.cache/aotorch)
+    or a path (``~`` expanded)."""
+    if setting is None:
+        return None
+    if setting != USER_CACHE:
+        return os.path.expanduser(setting)
+    if os.environ.get("AOTORCH_CACHE_DIR"):
+        return os.path.expanduser(os.environ["AOTORCH_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "aotorch")
+
+
 class Cache:
     """A directory of checksummed results, ``<directory>/<prefix>-<key[:20]>.pt``.
 

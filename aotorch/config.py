@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import os
+import re
 import sys
 from dataclasses import dataclass, field
 from typing import Any, List, Mapping, Optional
@@ -22,6 +23,7 @@ from hydra.errors import HydraException
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
+from .cache import USER_CACHE, USER_CACHE_DOC
 from .controllers import CONTROLLERS
 from .samplers import SAMPLER_METHODS
 from .schema import ConfigError, bounded, check_ranges, described, field_docs, one_of, validate
@@ -36,6 +38,7 @@ _PLUGINS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "plugins")
 if _PLUGINS not in sys.path:
     sys.path.append(_PLUGINS)
 
+BURN_IN = 200          # frames of the default burn-in (sim.burn_in null) of runs longer than that
 CONF_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
 
 
@@ -60,14 +63,22 @@ class TelescopeConfig:
 class ChangeConfig:
     """``atmosphere.change``: from frame ``at_step`` r0 and/or the wind speeds change (a ramp over ramp_steps)."""
 
-    at_step: int = bounded(MISSING, 0, 10**12, doc="first frame of the change")
+    at_step: Optional[int] = bounded(None, 0, 10**12, doc="first frame of the change (null, with every field "
+                                                          "below null: no change)")
     r0: Optional[float] = bounded(None, 0.01, 100, doc="new Fried parameter (m); null: unchanged")
     wind_scale: Optional[float] = bounded(None, 0, 100, lo_open=True, doc="multiplier on all speeds; null: 1")
     ramp_steps: int = bounded(0, 0, 10**12, doc="0: a step; else a linear ramp over this many frames")
     noise_variance: Optional[float] = bounded(None, 0, 10_000, doc="new WFS noise variance (rad^2 per slope; a guide "
                                                                    "star flux change); null: unchanged")
 
+    def is_set(self) -> bool:
+        """Whether any field says a change: the empty change (every field at its default) is no change."""
+        return self != ChangeConfig()
+
     def check(self, run) -> list[tuple[str, str]]:
+        if self.at_step is None:
+            return [("atmosphere.change.at_step", "must be set (the first frame of the change) when the change sets "
+                                                  "r0, wind_scale, noise_variance or ramp_steps")]
         if self.r0 is None and self.wind_scale is None and self.noise_variance is None:
             return [("atmosphere.change", "sets none of r0, wind_scale, noise_variance")]
         return []
@@ -86,7 +97,10 @@ class AtmosphereConfig:
                                       doc="wind direction per layer (deg from +x)")
     fractions: List[float] = bounded(None, 0, 1, factory=lambda: [MISSING], doc="relative Cn2 per layer")
     frequency: float = bounded(500.0, 1, 100_000, doc="loop frame rate (Hz)")
-    change: Optional[ChangeConfig] = described(None, doc="non-stationary event (experiment=nonstationary)")
+    change: Optional[ChangeConfig] = described(factory=ChangeConfig, doc="non-stationary event (experiment="
+                                                                          "nonstationary; on the command line "
+                                                                          "atmosphere.change={at_step:1000,r0:0.35} "
+                                                                          "or atmosphere.change.at_step=1000 ...)")
 
     @property
     def dt(self) -> float:
@@ -177,7 +191,8 @@ class SimConfig:
     """``sim``: run length, seeds, numerics and output."""
 
     steps: int = bounded(1000, 0, 10**9, doc="frames at the frame rate (0: build the system, write the geometry)")
-    burn_in: int = bounded(200, 0, 10**9, doc="frames excluded from the averages")
+    burn_in: Optional[int] = bounded(None, 0, 10**9, doc=f"frames excluded from the averages (null: "
+                                                         f"{BURN_IN} frames, or half of a run of at most {BURN_IN})")
     seed: int = bounded(0, 0, 2**32 - 1, doc="seed of the turbulence, the noise and the ensembles")
     device: str = one_of("cpu", ("cpu", "cuda", "auto"), doc="where the tensors live")
     dtype: str = one_of("float64", ("float32", "float64"), doc="floating-point precision")
@@ -191,11 +206,23 @@ class SimConfig:
     progress: bool = described(True, doc="progress bar")
     divergence_windows: int = bounded(3, 0, 10**6, doc="stop when the residual exceeds the open-loop turbulence in "
                                                         "this many consecutive log windows (0: only on blow-up)")
-    cache_dir: Optional[str] = described("runs/cache", doc="offline results (DM fit, Riccati gains); null: none")
-    threads: Optional[int] = bounded(None, 1, 1024, doc="torch / BLAS threads of this run (null: the cores, divided "
-                                                        "by the jobs a parallel launcher runs at once)")
+    cache_dir: Optional[str] = described(USER_CACHE, doc=f"offline results (DM fit, Riccati gains), a folder; "
+                                                         f"{USER_CACHE}: one per user ({USER_CACHE_DOC}); null: none")
+    threads: Optional[int] = bounded(None, 1, 1024, doc="torch / BLAS intra-op threads of this run (null: 1, "
+                                                        "robust on a shared machine, where more busy-wait; a "
+                                                        "Slurm job: its cpus_per_task)")
+    workers: Optional[int] = bounded(None, 1, 1024, doc="threads of the LETKF's batched eigendecompositions, one "
+                                                        "LAPACK thread each; no result depends on it (null: the "
+                                                        "cores, divided by the jobs a launcher runs at once)")
     max_memory_gb: Optional[float] = bounded(None, 0, 1e6, lo_open=True,
                                              doc="refuse runs estimated above this (null: 80 % of the available)")
+
+    def resolve(self) -> None:
+        """Give the null defaults that depend on other fields their values (``burn_in``; ``burn_in_defaulted``, not
+        a field, records it for the note the app prints)."""
+        self.burn_in_defaulted = self.burn_in is None
+        if self.burn_in is None:
+            self.burn_in = BURN_IN if self.steps > BURN_IN else self.steps // 2
 
     def check(self, run) -> list[tuple[str, str]]:
         out = []
@@ -275,6 +302,12 @@ def field_help(law: str) -> str:
     return "\n".join(lines)
 
 
+def job_dirname(overrides: str) -> str:
+    """A sweep job's folder name from Hydra's ``override_dirname`` ('a=1,++controller.members=32'), without the
+    override grammar's prefixes (+, ++, ~) that say how a key is set, not what it is."""
+    return re.sub(r"(^|,)[+~]+", r"\1", overrides)
+
+
 def _register() -> None:
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=RunConfig)
@@ -282,6 +315,8 @@ def _register() -> None:
         cs.store(group="controller", name=f"{name}_schema", node=law.schema)
     if not OmegaConf.has_resolver("aotorch_fields"):
         OmegaConf.register_new_resolver("aotorch_fields", field_help)
+    if not OmegaConf.has_resolver("aotorch_dirname"):
+        OmegaConf.register_new_resolver("aotorch_dirname", job_dirname)
 
 
 _register()
@@ -361,6 +396,9 @@ def parse_config(cfg: DictConfig | Mapping) -> RunConfig:
         run = OmegaConf.to_object(_typed(cfg))
     except OmegaConfBaseException as err:
         raise ConfigError(explain(err)) from None
+    run.sim.resolve()
+    if run.atmosphere.change is not None and not run.atmosphere.change.is_set():
+        run.atmosphere.change = None          # the composed config holds an empty change node: no change
     validate(run)
     return run
 

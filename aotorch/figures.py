@@ -175,9 +175,25 @@ def curve_labels(keys: Sequence[tuple], names: Sequence[str]) -> list[str]:
                                        if k[i] is not None]) for k in keys]
 
 
-def loss_figure(rows: Sequence[Mapping], reference: str = "kf"):
-    """Figures 2 and 3: loss (E_ref - E) / E_ref versus members (log axis), one curve per law / noise (CURVE_KEYS),
-    the mean over seeds with their min-max as error bars; None when no row has members and a loss."""
+FAILED_LABEL = "diverged / failed (no summary.json)"
+
+
+def _mark_failed(ax, failed: Sequence[Mapping], colours: Mapping[tuple, str]) -> None:
+    """An 'x' at the top of the axis at each failed job's members, in its curve's colour (grey where no run of the
+    curve finished): a diverged run has no loss, so its point would otherwise just be missing from the curve."""
+    if not failed:
+        return
+    top = ax.get_xaxis_transform()           # x in data (members), y in axes fractions
+    for point in failed:
+        colour = colours.get(tuple(point.get(k) for k in CURVE_KEYS), "0.3")
+        ax.plot(int(point["members"]), 0.96, "x", transform=top, color=colour, markersize=8, markeredgewidth=2)
+    ax.plot([], [], "x", color="0.3", markersize=8, markeredgewidth=2, label=FAILED_LABEL)    # one legend entry
+
+
+def loss_figure(rows: Sequence[Mapping], reference: str = "kf", failed: Sequence[Mapping] = ()):
+    """Figures 2 and 3: loss 100 (E_ref - E) / E_ref in % versus members (log axis), one curve per law / noise
+    (CURVE_KEYS), the mean over seeds with their min-max as error bars; ``failed`` (CURVE_KEYS and members of the
+    jobs without summary.json) marked by an 'x' at the top. None when no row has members and a loss."""
     loss_key = f"loss_vs_{reference}"
     curves = loss_curves(rows, loss_key)
     if not curves:
@@ -185,22 +201,26 @@ def loss_figure(rows: Sequence[Mapping], reference: str = "kf"):
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     keys = sorted(curves, key=lambda k: tuple(str(v) for v in k))
-    members = sorted({m for c in curves.values() for m in c})
+    members = sorted({m for c in curves.values() for m in c} | {int(p["members"]) for p in failed})
+    colours = {}
     for key, label in zip(keys, curve_labels(keys, CURVE_KEYS)):
         m = sorted(curves[key])
         loss = [np.asarray(curves[key][x]) for x in m]
         mean = np.array([v.mean() for v in loss])
         spread = np.array([[mean[i] - v.min(), v.max() - mean[i]] for i, v in enumerate(loss)]).T
         seeds = max(len(v) for v in loss)
-        ax.errorbar(m, 100 * mean, yerr=100 * spread, marker="o", capsize=3,
-                    label=label + (f" ({seeds} seeds)" if seeds > 1 else ""))
+        bars = ax.errorbar(m, 100 * mean, yerr=100 * spread, marker="o", capsize=3,
+                           label=label + (f" ({seeds} seeds)" if seeds > 1 else ""))
+        colours[key] = bars.lines[0].get_color()
+    _mark_failed(ax, failed, colours)
     ax.axhline(0, color="0.5", linewidth=0.8)
     ax.set_xscale("log", base=2)
     ax.set_xticks(members, [str(m) for m in members])
     ax.set_xlabel("members m")
-    ax.set_ylabel(f"loss against the {reference.upper()} (%)")
+    ref = reference.upper()
+    ax.set_ylabel(f"loss against the {ref}, (E_{ref} - E) / E_{ref} in %")
     telescopes = ", ".join(sorted({str(k[CURVE_KEYS.index("telescope")]) for k in keys}))
-    ax.set_title(f"{telescopes}: (E_{reference} - E) / E_{reference}; mean over seeds, bars: min-max", fontsize=9)
+    ax.set_title(f"{telescopes}: mean over seeds, bars: min-max (rows.csv: {loss_key} as a fraction)", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -211,7 +231,8 @@ def loss_figure(rows: Sequence[Mapping], reference: str = "kf"):
 
 
 class EnergyTrace(NamedTuple):
-    """E_k of one run: frames [K], values [K], where the turbulence changes (frame, ramp frames) and its panel."""
+    """E_k of one run: frames [K], values [K], where the turbulence changes (frame, ramp frames), its panel and
+    what changes, in words ('r0 0.525 -> 0.35 m, wind x1.5 at frame 1500'; '' when not known)."""
 
     label: str
     panel: str
@@ -219,6 +240,7 @@ class EnergyTrace(NamedTuple):
     energy: np.ndarray
     change_at: int
     ramp_steps: int
+    change: str = ""
 
 
 def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
@@ -229,9 +251,18 @@ def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
     return (c[k] - c[lo]) / (k - lo)
 
 
+def energy_title(traces: Sequence[EnergyTrace], window: int) -> str:
+    """The energy figure's title: what changed (the runs' distinct changes, joined by '; '), how the change is
+    marked and the smoothing; the sweeps (step, drift, flux drop) differ only in it."""
+    changes = "; ".join(sorted({t.change for t in traces if t.change}))
+    marks = "dashed: the change" + (", shaded: its ramp" if any(t.ramp_steps for t in traces) else "")
+    return ("coherent energy per frame" + (f": {changes}" if changes else "") +
+            f"\n{marks}; each curve a trailing {window}-frame mean")
+
+
 def energy_figure(traces: Sequence[EnergyTrace], window: int = 50):
     """E_k versus frame (trailing ``window``-frame mean), one panel per ``panel`` (e.g. the profiler), the change
-    frame marked (its ramp shaded); None without traces."""
+    frame marked (its ramp shaded) and named in the title (:func:`energy_title`); None without traces."""
     if not traces:
         return None
     plt = pyplot()
@@ -249,7 +280,7 @@ def energy_figure(traces: Sequence[EnergyTrace], window: int = 50):
         ax.set_xlabel("frame k")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    axes[0, 0].set_ylabel(f"E_k = exp(-sigma^2_k), {window}-frame mean")
-    fig.suptitle("coherent energy per frame; dashed: the turbulence change", fontsize=10)
+    axes[0, 0].set_ylabel(f"E_k = exp(-sigma^2_k), trailing {window}-frame mean")
+    fig.suptitle(energy_title(traces, window), fontsize=10)
     fig.tight_layout()
     return fig

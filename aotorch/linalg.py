@@ -27,15 +27,18 @@ __all__ = [
     "RiccatiError",
     "analysis_flops",
     "batched_eigh",
+    "get_workers",
     "etkf_weights",
     "etkf_analysis",
     "inverse_sqrt",
     "newton_schulz_root",
+    "set_workers",
     "solve_filter_dare",
     "kalman_gain",
 ]
 
 SOLVERS = ("eigh", "cholesky", "newton_schulz")
+_WORKERS = [1]                     # threads of batched_eigh's default (set_workers): a process setting, like torch's
 NEWTON_SCHULZ_MAX_ITER = 30        # the iteration cap of every Newton-Schulz entry point
 
 
@@ -56,6 +59,18 @@ def _batch_shape(named: list[tuple[str, torch.Size]]) -> torch.Size:
     return shape
 
 
+def set_workers(workers: int) -> None:
+    """The threads a batched analysis may spread its eigendecompositions over (:func:`get_workers`), >= 1. Unlike
+    torch's intra-op threads they never change a bit of the result (:func:`batched_eigh`)."""
+    _check_workers(workers)
+    _WORKERS[0] = workers
+
+
+def get_workers() -> int:
+    """The threads set by :func:`set_workers` (1 until then)."""
+    return _WORKERS[0]
+
+
 def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Eigenpairs of a batch of symmetric matrices, the batch optionally spread over threads.
 
@@ -64,16 +79,15 @@ def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Ten
     ``torch.linalg.eigh`` (which reads the lower triangle) on the whole batch when ``workers`` is None or
     the batch holds fewer than two matrices.
 
-    With ``workers`` = t the result is that of t calls of ``torch.linalg.eigh`` with one LAPACK thread on
-    the t contiguous chunks of the flattened batch (``tensor_split``), bit for bit, but the matrices are
-    handed out one at a time to t Python threads, each taking the next as soon as it is free (a thread
-    slowed by other work of the process, e.g. the driving-noise draw, takes fewer).  Each matrix is solved
-    into its slot of its chunk's batched column-major result, whose address modulo 64 bytes is what
-    LAPACK's kernels depend on: solved elsewhere (e.g. alone), 51 of 69 random SPD 197 x 197 float32
-    matrices come out different in the last bits.  ``torch.set_num_threads(1)`` holds for the whole
-    parallel section and the previous count is restored after it.  The count is process-global, so other
-    Python threads computing with torch meanwhile run on one thread too.  CPU tensors only: on another
-    device the batch goes to one call.
+    With ``workers`` = t the matrices are handed out one at a time to t Python threads of one LAPACK thread
+    each, every thread taking the next matrix as soon as it is free (a thread slowed by other work, of this
+    process or another, takes fewer), and each matrix is solved into its slot of one batched column-major
+    result, as the one-call ``torch.linalg.eigh`` on one thread lays it out. LAPACK's kernels may depend on
+    a matrix's address modulo 64 bytes, so the slot, not the thread, fixes the bits: the result is that
+    one-thread call's, bit for bit, for every t and every order in which the threads take the matrices.
+    ``torch.set_num_threads(1)`` holds for the whole parallel section and the previous count is restored
+    after it. The count is process-global, so other Python threads computing with torch meanwhile run on
+    one thread too. CPU tensors only: on another device the batch goes to one call.
 
     Parameters
     ----------
@@ -90,12 +104,10 @@ def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Ten
     flat = A.reshape(-1, *A.shape[-2:])
     if workers is None or A.device.type != "cpu" or flat.shape[0] < 2:
         return torch.linalg.eigh(A)
-    m = flat.shape[-1]
-    sizes = [chunk.shape[0] for chunk in flat.tensor_split(min(workers, flat.shape[0]))]
-    slots = [(c, j) for c, size in enumerate(sizes) for j in range(size)]      # matrix -> (chunk, index in it)
+    n, m = flat.shape[0], flat.shape[-1]
     real = flat.real.dtype if flat.is_complex() else flat.dtype                 # eigenvalues are real
-    d_parts = [flat.new_empty(size, m, dtype=real) for size in sizes]
-    V_parts = [flat.new_empty(size, m, m).mT for size in sizes]                 # batched column-major, as eigh's
+    d = flat.new_empty(n, m, dtype=real)
+    V = flat.new_empty(n, m, m).mT                                              # batched column-major, as eigh's
     order = itertools.count()                                                   # next() is atomic under the GIL
 
     def solve() -> None:
@@ -103,21 +115,23 @@ def batched_eigh(A: torch.Tensor, workers: int | None = None) -> tuple[torch.Ten
         # torch.get_num_threads(); eigh calls it only to copy more than 32768 elements, so without this call
         # matrices up to 181 x 181 would be solved on LAPACK's default thread count (tests/test_linalg.py)
         torch.get_num_threads()
-        while (g := next(order)) < len(slots):
-            c, j = slots[g]
-            torch.linalg.eigh(flat[g], out=(d_parts[c][j], V_parts[c][j]))
+        while (g := next(order)) < n:
+            _eigh_into(flat[g], d[g], V[g])
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        with ThreadPoolExecutor(len(sizes)) as pool:
-            for future in [pool.submit(solve) for _ in sizes]:
+        with ThreadPoolExecutor(min(workers, n)) as pool:
+            for future in [pool.submit(solve) for _ in range(min(workers, n))]:
                 future.result()
     finally:
         torch.set_num_threads(threads)
-    d = torch.cat(d_parts)
-    V = torch.cat(V_parts)
     return d.reshape(*batch, -1), V.reshape(A.shape)
+
+
+def _eigh_into(a: torch.Tensor, d: torch.Tensor, V: torch.Tensor) -> None:
+    """One matrix's eigenpairs written into the given slots (a [m, m], d [m], V [m, m] column-major)."""
+    torch.linalg.eigh(a, out=(d, V))
 
 
 def inverse_sqrt(

@@ -3,7 +3,8 @@
 Each estimate is in bytes, from the sizes alone (no allocation): the geometry (the illuminated-fraction grid of
 32 x 32 samples per subaperture), the atmosphere (:func:`aotorch.atmosphere.atmosphere_bytes`), the dense
 interaction matrix and reconstructor of the integrator, the KF (Riccati doubling iterates and the gain), the
-minimum-variance DM fit, and the ensembles ([n, m] blocks, local LETKF batches, Gram matrices, sampler draws).
+minimum-variance DM fit, the ensembles ([n, m] blocks, local LETKF batches, Gram matrices, sampler draws) and what
+grows with the run length (the per-frame series, the profiler's history).
 The counts of valid actuators and slopes are bounded from the pupil area (pi/4 of the grid), so huge sizes are
 refused before even the geometry is built.
 """
@@ -90,6 +91,13 @@ def ensemble_bytes(s: Sizes, members: int, element: int, *, local: tuple[int, in
     return total
 
 
+def series_bytes(steps: int, element: int, log_interval: int, estimates: int) -> int:
+    """What grows with the run length: the per-frame residual and open-loop variances ([steps] each, in the run's
+    dtype) and their float64 copies for the averages, one step time per log window (a Python float in a list) and,
+    with the estimated profiler, its history of ``estimates`` entries (a small dict each)."""
+    return steps * (2 * element + 3 * 8) + 32 * (steps // log_interval + 1) + 1024 * estimates
+
+
 def run_estimate(run) -> list[tuple[str, str, int]]:
     """(driving field, what, bytes) of every allocation that scales with the input of the run config."""
     t, sim = run.telescope, run.sim
@@ -101,6 +109,9 @@ def run_estimate(run) -> list[tuple[str, str, int]]:
     out = [("telescope.n_subaps", "the geometry", geometry_bytes(s)),
            ("telescope.n_subaps", "the plant (DM, WFS)", plant_bytes(s, element)),
            ("telescope.n_subaps", "the atmosphere", atmosphere_bytes(s.n_pix, len(run.atmosphere.speeds), dtype))]
+    estimates = sim.steps // run.profiler.interval + 1 if run.profiler.name == "estimated" else 0
+    out.append(("sim.steps", f"the per-frame series of {sim.steps} frames",
+                series_bytes(sim.steps, element, sim.log_interval, estimates)))
     name = run.controller.name
     if name == "integrator":
         out.append(("telescope.n_subaps", "the integrator's interaction matrix", integrator_bytes(s, element)))
@@ -133,8 +144,7 @@ def check_memory(run, limit_gb: float | None) -> None:
     if total <= limit:
         return
     field, what, biggest = max(parts, key=lambda p: p[2])
-    value = {"telescope.n_subaps": run.telescope.n_subaps, "controller.members": getattr(run.controller, "members",
-                                                                                          None),
-             "dm.fit": run.dm.fit}[field]
+    value = {"sim.steps": run.sim.steps, "telescope.n_subaps": run.telescope.n_subaps, "dm.fit": run.dm.fit,
+             "controller.members": getattr(run.controller, "members", None)}[field]
     raise ConfigError(f"{field}: {value} needs about {total / GB:.3g} GB ({what}: {biggest / GB:.3g} GB), over "
                       f"sim.max_memory_gb = {limit / GB:.3g}")

@@ -4,12 +4,15 @@ Collects every summary.json under DIR (a Hydra multirun folder, or several), pri
 sorted by the ``--by`` keys, and the loss of coherent energy against the reference law, (E_ref - E) / E_ref, as
 in the paper's figures 2 and 3, for runs that share everything but the law: the same ``setup_id`` (telescope,
 atmosphere with its change, WFS, DM, noise, steps, burn-in, seed, dtype) and, for laws on a turbulence model,
-the same ``model_id``. A run without a unique reference gets no loss and a note saying why. Job folders (those
-with a ``.hydra`` config) without summary.json, failed or unfinished jobs, are listed after the table.
+the same ``model_id``. A run without a unique reference gets no loss and a note saying why. The loss is a
+fraction in the table and rows.csv (0.01 = 1 %), in % on the figure. The last column, ``path``, is the run folder:
+it tells identical reruns apart. Job folders (those with a ``.hydra`` config) without summary.json, failed or
+unfinished jobs, are listed after the table.
 
 ``--plot`` (needs matplotlib, ``.[plots]``) also writes DIR/report/ (DIR: the first folder given): table.md,
-rows.csv (one row per run and per missing job), loss_vs_members.png / .svg (figures 2 and 3) and, for runs with
-``atmosphere.change``, energy_vs_frame.png / .svg (E_k from each run's TensorBoard file, the change marked); the
+rows.csv (one row per run and per missing job), loss_vs_members.png / .svg (figures 2 and 3, the failed jobs marked
+at their member counts; when it cannot be drawn, one line says why) and, for runs with ``atmosphere.change``,
+energy_vs_frame.png / .svg (E_k from each run's TensorBoard file, the change marked and named in the title); the
 figures also go to a TensorBoard file in DIR/report (``tensorboard --logdir runs`` shows them).
 """
 from __future__ import annotations
@@ -77,8 +80,14 @@ def with_loss(rows: list[dict], reference: str) -> list[dict]:
     return rows
 
 
+def value(row: dict, column: str):
+    """A row's value in ``column`` (None where it has none); the column ``path`` is the run folder."""
+    return row.get("_path") if column == "path" else row.get(column)
+
+
 def table(rows: list[dict], columns) -> str:
-    cols = [c for c in columns if any(c in r for r in rows)]
+    """Markdown table of ``rows`` in the ``columns`` some row has (``path``: the rows read from a folder)."""
+    cols = [c for c in columns if any(c in r or value(r, c) is not None for r in rows)]
 
     def cell(v):
         if isinstance(v, float):
@@ -86,8 +95,43 @@ def table(rows: list[dict], columns) -> str:
         return "" if v is None else str(v)
 
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows]
+    lines += ["| " + " | ".join(cell(value(r, c)) for c in cols) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def loss_note(rows: list[dict], reference: str) -> str:
+    """The line under the table saying the loss column is a fraction ('' when no row has a loss)."""
+    key = f"loss_vs_{reference}"
+    if not any(key in r for r in rows):
+        return ""
+    return f"\n{key}: (E_{reference} - E) / E_{reference} as a fraction (0.01 = 1 %; the loss figure plots it in %)"
+
+
+def why_no_loss(rows: list[dict], reference: str) -> str | None:
+    """Why the loss figure has no point (no run with members has a loss against ``reference``); None when it has."""
+    from .figures import loss_curves
+
+    if loss_curves(rows, f"loss_vs_{reference}"):
+        return None
+    ensembles = [r for r in rows if r.get("members") is not None]
+    refs: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r.get("controller") == reference and "coherent_energy" in r:
+            refs.setdefault((r.get("setup_id"), r.get("model_id")), []).append(r)
+    if not ensembles:
+        return "no run has members (an etkf or letkf run)"
+    if not refs:
+        return f"no {reference} run, so no run has a loss against {reference} (--reference names another law)"
+    if not any("setup_id" in r for r in ensembles):
+        return "the summaries have no setup_id (older runs)"
+    shared = max((refs.get((r.get("setup_id"), r.get("model_id")), []) for r in ensembles), key=len)
+    labels = sorted({run_label(r) for r in shared})
+    if len(shared) > 1 and len(labels) == 1:    # with_loss pairs a unique reference only: reruns leave none
+        return (f"{len(shared)} {reference} runs share one setup (identical reruns?); keep one per setup or pass a "
+                f"folder per sweep")
+    if len(shared) > 1:                          # e.g. the KF stale and retune of a non-stationary sweep
+        return f"{len(shared)} {reference} runs share one setup ({', '.join(labels)}): no unique reference"
+    return f"no {reference} run shares its setup (setup_id, model_id) with a run that has members"
 
 
 def run_label(row: dict) -> str:
@@ -101,9 +145,25 @@ def run_label(row: dict) -> str:
     return " ".join(parts)
 
 
+def describe_change(config) -> str:
+    """A run's ``atmosphere.change`` in words, from its config (the values before the change: atmosphere.r0,
+    wfs.noise_variance): 'r0 0.525 -> 0.35 m, wind x1.5 at frame 1500', 'r0 0.525 -> 0.35 m ramped over frames
+    0-4000', 'noise 0.1 -> 1 rad^2 per slope at frame 1500'."""
+    change = config["atmosphere"]["change"]
+    what = []
+    if change.get("r0") is not None:
+        what.append(f"r0 {config['atmosphere']['r0']:g} -> {change['r0']:g} m")
+    if change.get("wind_scale") is not None:
+        what.append(f"wind x{change['wind_scale']:g}")
+    if change.get("noise_variance") is not None:
+        what.append(f"noise {config['wfs']['noise_variance']:g} -> {change['noise_variance']:g} rad^2 per slope")
+    at, ramp = int(change["at_step"]), int(change.get("ramp_steps") or 0)
+    return ", ".join(what) + (f" ramped over frames {at}-{at + ramp}" if ramp else f" at frame {at}")
+
+
 def energy_traces(rows: list[dict]):
     """E_k per frame (TensorBoard tag coherent_energy/frame) of the runs whose .hydra/config.yaml sets
-    atmosphere.change, with the change frame and ramp; one panel per telescope and profiler."""
+    atmosphere.change, with the change frame, ramp and description; one panel per telescope and profiler."""
     from omegaconf import OmegaConf
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -111,9 +171,11 @@ def energy_traces(rows: list[dict]):
 
     traces = []
     for r in rows:
-        config = os.path.join(r["_path"], ".hydra", "config.yaml")
-        change = OmegaConf.load(config).atmosphere.get("change") if os.path.exists(config) else None
-        if change is None or "coherent_energy" not in r:
+        path = os.path.join(r["_path"], ".hydra", "config.yaml")
+        config = OmegaConf.load(path) if os.path.exists(path) else None
+        change = config.atmosphere.get("change") if config is not None else None
+        # no change: null, or (newer configs) a node of nulls; a run's change always has its at_step
+        if change is None or change.get("at_step") is None or "coherent_energy" not in r:
             continue
         events = EventAccumulator(r["_path"], size_guidance={"scalars": 0})    # 0: every frame
         events.Reload()
@@ -122,8 +184,34 @@ def energy_traces(rows: list[dict]):
         scalars = events.Scalars("coherent_energy/frame")
         traces.append(EnergyTrace(run_label(r), f"{r['telescope']}, profiler {r.get('profiler', 'oracle')}",
                                   np.array([e.step for e in scalars]), np.array([e.value for e in scalars]),
-                                  int(change.at_step), int(change.get("ramp_steps") or 0)))
+                                  int(change.at_step), int(change.get("ramp_steps") or 0), describe_change(config)))
     return traces
+
+
+# where a failed job's loss-curve key (figures.CURVE_KEYS) and members are in its .hydra/config.yaml
+FAILED_FIELDS = {"telescope": "telescope.name", "controller": "controller.name", "members": "controller.members",
+                 "piston": "controller.piston", "partitions": "controller.partitions",
+                 "noise_variance": "wfs.noise_variance", "driving_noise": "model.driving_noise"}
+
+
+def failed_points(missing: list[str]) -> list[dict]:
+    """The FAILED_FIELDS of the missing jobs that have members, read from their .hydra/config.yaml: a diverged
+    run writes no summary.json, so its loss-curve point is marked from its config. Unreadable configs are skipped."""
+    import yaml
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    points = []
+    for job in missing:
+        try:
+            config = OmegaConf.load(os.path.join(job, ".hydra", "config.yaml"))
+            point = {k: OmegaConf.select(config, v, throw_on_resolution_failure=False)
+                     for k, v in FAILED_FIELDS.items()}
+        except (OSError, ValueError, yaml.YAMLError, OmegaConfBaseException):
+            continue
+        if point["members"] is not None:
+            points.append(point)
+    return points
 
 
 def missing_list(missing: list[str]) -> str:
@@ -138,11 +226,11 @@ def write_csv(path: str, rows: list[dict], missing: list[str], columns) -> None:
     """One row per run (``columns``, the run folder as ``path``) and one per missing job (its note and folder)."""
     with open(path, "w", newline="") as fh:
         out = csv.writer(fh)
-        out.writerow([*columns, "path"])
+        out.writerow(columns)
         for r in rows:
-            out.writerow(["" if r.get(c) is None else r.get(c) for c in columns] + [r["_path"]])
+            out.writerow(["" if value(r, c) is None else value(r, c) for c in columns])
         for job in missing:
-            out.writerow(["" if c != "note" else MISSING_NOTE for c in columns] + [job])
+            out.writerow([{"note": MISSING_NOTE, "path": job}.get(c, "") for c in columns])
 
 
 def write_report(out_dir: str, text: str, rows: list[dict], missing: list[str], columns, reference: str) -> list[str]:
@@ -157,7 +245,8 @@ def write_report(out_dir: str, text: str, rows: list[dict], missing: list[str], 
     with open(written[0], "w") as fh:
         fh.write(text + "\n")
     write_csv(written[1], rows, missing, columns)
-    figures = {"loss_vs_members": loss_figure(rows, reference), "energy_vs_frame": energy_figure(energy_traces(rows))}
+    figures = {"loss_vs_members": loss_figure(rows, reference, failed_points(missing)),
+               "energy_vs_frame": energy_figure(energy_traces(rows))}
     for stale in glob.glob(os.path.join(out_dir, "events.out.tfevents.*")):     # a report run again replaces its own
         os.remove(stale)
     writer = SummaryWriter(log_dir=out_dir)
@@ -193,12 +282,15 @@ def main(argv=None) -> int:
     rows = with_loss(rows, args.reference)
     keys = [k for k in args.by.split(",") if k]
     rows.sort(key=lambda r: tuple((str(type(r.get(k))), r.get(k) if r.get(k) is not None else "") for k in keys))
-    columns = COLUMNS + (f"loss_vs_{args.reference}", "note")
-    text = table(rows, columns) + missing_list(missing)
+    columns = COLUMNS + (f"loss_vs_{args.reference}", "note", "path")
+    text = table(rows, columns) + loss_note(rows, args.reference) + missing_list(missing)
     print(text)
     if args.plot:
         written = write_report(os.path.join(args.paths[0], "report"), text, rows, missing, columns, args.reference)
         print(f"\nwrote {', '.join(written)}")
+        why = why_no_loss(rows, args.reference)
+        if why is not None:
+            print(f"aotorch.report: no loss figure: {why}")
     return 0
 
 

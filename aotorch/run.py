@@ -15,12 +15,13 @@ from typing import Any, Callable, Mapping, NamedTuple
 import torch
 
 from .atmosphere import FrozenFlowAtmosphere, ramp_progress
-from .cache import Cache, fingerprint, write_json_atomic
-from .config import RunConfig, parse_config, plain
+from .cache import Cache, cache_directory, fingerprint, write_json_atomic
+from .config import ModelConfig, RunConfig, parse_config, plain
 from .controllers import CONTROLLERS, build_controller
 from .controllers.base import Controller
 from .dm import DeformableMirror
 from .geometry import Geometry, build_geometry, decompose
+from .linalg import get_workers, set_workers
 from .logger import RunLogger
 from .loop import run_loop
 from .memory import check_memory
@@ -67,7 +68,7 @@ def build_system(run: RunConfig) -> System:
             directions_deg=a.directions, fractions=a.fractions, dt=a.dt, seed=run.sim.seed, device=device,
             dtype=dtype, schedule=schedule)
     with arguments_of("sim", run.sim, {"directory": "cache_dir"}):
-        cache = Cache(run.sim.cache_dir)
+        cache = Cache(cache_directory(run.sim.cache_dir))
     with arguments_of("dm", run.dm, {"dm_fit": "fit"}):
         plant = Plant(geometry=geometry, wfs=ShackHartmann(geometry, device, dtype, run.wfs.model),
                       fried=FriedModel(geometry, device, dtype), dm=DeformableMirror(geometry, run.dm.coupling, device,
@@ -148,7 +149,7 @@ def setup_id(run: RunConfig) -> str:
     for group in ("controller", "model"):
         cfg.pop(group)
     for key in ("progress", "log_interval", "image_interval", "image_scale", "draw_geometry", "cache_dir", "device",
-                "divergence_windows", "max_memory_gb", "threads"):
+                "divergence_windows", "max_memory_gb", "threads", "workers"):
         cfg["sim"].pop(key)
     return fingerprint(cfg)[:16]
 
@@ -159,30 +160,36 @@ def model_id(run: RunConfig) -> str:
 
 
 def default_threads(concurrent_jobs: int = 1) -> int:
-    """Threads per run: the cores this process may use, shared by the jobs that run at once (at least 1)."""
+    """The cores this process may use, shared by the jobs that run at once (at least 1)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     return max(1, cores // max(1, concurrent_jobs))
 
 
-def set_threads(threads: int) -> None:
-    """torch intra-op threads and the BLAS / OpenMP pools (threadpoolctl) of this process."""
+def set_threads(threads: int, workers: int | None = None) -> None:
+    """torch intra-op threads and the BLAS / OpenMP pools (threadpoolctl) of this process, and the worker threads
+    of the batched eigendecompositions (:func:`aotorch.linalg.set_workers`; None: unchanged)."""
     from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(threads)
     threadpool_limits(limits=threads)
+    if workers is not None:
+        set_workers(workers)
 
 
-def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str, Any]:
+def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str,
+                   share: tuple[int, int] | None = None) -> dict[str, Any]:
     """Run the experiment described by ``cfg`` (a RunConfig, or a composed config to validate), writing into
     ``run_dir``.
 
+    ``share``: the (threads, workers) that ``sim.threads`` / ``sim.workers`` null stand for (default: 1 intra-op
+    thread, and the cores as eigendecomposition workers; a launcher's job gets its share of the cores).
     Validation (ConfigError) happens before anything is written; summary.json is written last, atomically.
     Returns the summary.
     """
     run = cfg if isinstance(cfg, RunConfig) else parse_config(cfg)
     sim = run.sim
-    if sim.threads is not None:
-        set_threads(sim.threads)
+    threads, workers = share or (1, default_threads())
+    set_threads(sim.threads or threads, sim.workers or workers)
     t0 = time.perf_counter()
     if sim.steps == 0:
         system = build_system(run)
@@ -221,14 +228,45 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str) -> dict[str
     summary.update(profiler.summary())
     if CONTROLLERS[run.controller.name].cls.needs_model:
         summary["model_id"] = model_id(run)
-    hparams = {"telescope": run.telescope.name, "controller": run.controller.name,
-               "noise_variance": run.wfs.noise_variance, "steps": sim.steps, "seed": sim.seed}
-    hparams.update({k: v for k, v in plain(run)["controller"].items() if isinstance(v, (int, float, str, bool))})
-    logger.close(hparams, {k: summary[k] for k in ("coherent_energy", "residual_variance", "ms_per_step")})
+    logger.close(hparams(run), {k: summary[k] for k in ("coherent_energy", "residual_variance", "ms_per_step")})
     write_json_atomic(os.path.join(run_dir, "summary.json"), summary)
     log.info("%d frames in %.2f s (%.3g ms per frame): coherent energy %.6g", sim.steps, result.wall_s,
              result.ms_per_step, summary["coherent_energy"])
     return summary
+
+
+def _hparam_kinds() -> dict[str, type]:
+    """{``controller.<field>``: float or str} over every registered law's schema, and the model's fields: the
+    hparams every run writes (numbers as float, text and flags as str)."""
+    kinds: dict[str, type] = {}
+    for prefix, schemas in (("controller", [law.schema for law in CONTROLLERS.values()]), ("model", [ModelConfig])):
+        for schema in schemas:
+            for f in dataclasses.fields(schema):
+                numeric = any(t in str(f.type) for t in ("int", "float")) and "str" not in str(f.type)
+                kinds.setdefault(f"{prefix}.{f.name}", float if numeric else str)
+    return kinds
+
+
+def hparams(run: RunConfig) -> dict[str, Any]:
+    """The run's TensorBoard hparams, with the same keys in every run: the setup (telescope, noise, steps, burn-in,
+    seed, dtype, profiler), the model's fields and the union of every law's fields, so that the HParams table of a
+    logdir with several laws has a column for each. A field the run's law (or a law without a turbulence model)
+    does not have is NaN (numbers) or '' (text); flags are 'true' / 'false'."""
+    cfg = plain(run)
+    given = {f"controller.{k}": v for k, v in cfg["controller"].items()}
+    if CONTROLLERS[run.controller.name].cls.needs_model:
+        given.update({f"model.{k}": v for k, v in cfg["model"].items()})
+    out: dict[str, Any] = {"telescope": run.telescope.name, "controller": run.controller.name,
+                           "noise_variance": run.wfs.noise_variance, "steps": run.sim.steps,
+                           "burn_in": run.sim.burn_in, "seed": run.sim.seed, "dtype": run.sim.dtype,
+                           "profiler": run.profiler.name}
+    for key, kind in _hparam_kinds().items():
+        value = given.get(key)
+        if kind is float:
+            out[key] = float(value) if isinstance(value, (int, float)) else math.nan
+        else:
+            out[key] = "" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
+    return out
 
 
 def _summary_head(run: RunConfig, system: System) -> dict[str, Any]:
@@ -237,4 +275,4 @@ def _summary_head(run: RunConfig, system: System) -> dict[str, Any]:
             "n_subaps": g.n_valid_subaps, "n": g.n_state, "p": g.n_slopes, "n_pix": g.n_pix, "steps": run.sim.steps,
             "burn_in": run.sim.burn_in, "seed": run.sim.seed, "device": str(system.plant.device),
             "dtype": run.sim.dtype, "noise_variance": run.wfs.noise_variance, "setup_id": setup_id(run),
-            "threads": torch.get_num_threads()}
+            "threads": torch.get_num_threads(), "workers": get_workers()}

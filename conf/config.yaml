@@ -17,12 +17,15 @@ hydra:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${telescope.name}_${controller.name}
   sweep:
     dir: runs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}_${aotorch_dirname:${hydra.job.override_dirname}}
   job:
     chdir: false
     config:
       override_dirname:     # job folders are named by what changes the physics, not by bookkeeping paths
-        exclude_keys: [sim.cache_dir, sim.progress, sim.threads, sim.log_interval, sim.image_interval]
+        exclude_keys: [sim.cache_dir, sim.progress, sim.threads, sim.workers, sim.log_interval, sim.image_interval]
+  callbacks:
+    sweep_failures:         # the count of a sweep's failed jobs, exit 1 (aotorch/callbacks.py)
+      _target_: aotorch.callbacks.SweepFailures
   job_logging:              # aotorch's own log lines (build steps, timings) go to <run dir>/__main__.log only
     loggers:
       aotorch:

@@ -7,6 +7,7 @@ BLAS/OpenMP thread (threadpoolctl). Results do not depend on it (determinism is 
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,19 @@ def one_thread():
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def user_cache(cache_dir):
+    """The default ``sim.cache_dir`` (the per-user cache) of every run in the tests, subprocesses included, is the
+    session's cache folder: the suite never reads or writes the user's own cache."""
+    before = os.environ.get("AOTORCH_CACHE_DIR")
+    os.environ["AOTORCH_CACHE_DIR"] = str(cache_dir)
+    yield
+    if before is None:
+        os.environ.pop("AOTORCH_CACHE_DIR")
+    else:
+        os.environ["AOTORCH_CACHE_DIR"] = before
 
 
 def load_run(cache_dir, overrides=()) -> RunConfig:

@@ -53,7 +53,7 @@ SHORT = ("sim.steps=50", "sim.burn_in=10")
 # unknown key, a cross-field check, a failure found while building (a file as the cache dir, CUDA, a Riccati
 # solve that cannot converge) and Hydra's own override parser (controller=null).
 BAD_CLI = ("gain", "gain_text", "unknown_field", "burn_in", "cache_dir_file", "controller_null", "cuda",
-           "kf_max_iter")
+           "kf_max_iter", "steps_huge", "change_typo", "change_below_null", "sweep_without_m", "law_sweep_field")
 BAD = [
     ("gain", ("controller.gain=-1",), "controller.gain"),
     ("noise", ("wfs.noise_variance=-0.1",), "wfs.noise_variance"),
@@ -80,6 +80,20 @@ BAD = [
     ("pixels_per_subap", ("telescope.pixels_per_subap=2",),
      ("telescope.pixels_per_subap", "telescope.transmission_threshold")),
     ("kf_max_iter", ("controller=kf", "controller.max_iter=1"), ("controller.max_iter", "controller.tol")),
+    # what grows with the run length is under the memory guard (the estimate names sim.steps)
+    ("steps_huge", ("sim.steps=1000000000",), "sim.steps"),
+    ("steps_limit", ("sim.steps=100000000", "sim.max_memory_gb=1"), "sim.steps"),
+    # a turbulence change typed on the command line: bad values and keys name the change's field
+    ("change_typo", ("atmosphere.change={at_step:10,r00:0.3}",), "atmosphere.change.r00"),
+    ("change_nan", ("atmosphere.change={at_step:10,r0:nan}",), "atmosphere.change.r0"),
+    ("change_wind0", ("atmosphere.change={at_step:10,wind_scale:0}",), "atmosphere.change.wind_scale"),
+    ("change_no_step", ("atmosphere.change.r0=0.3",), "atmosphere.change.at_step"),
+    ("change_nothing", ("atmosphere.change.at_step=10",), "atmosphere.change"),
+    ("change_late", ("atmosphere.change={at_step:60,r0:0.3}",), "atmosphere.change.at_step"),
+    ("change_below_null", ("atmosphere.change=null", "atmosphere.change.at_step=10"), "atmosphere.change.at_step"),
+    # a sweep preset needs -m; a law's field in a sweep over laws gets the hint that works
+    ("sweep_without_m", ("experiment=fig2_quick",), "-m"),
+    ("law_sweep_field", ("-m", "controller=etkf,letkf", "controller.members=32"), "++controller.members"),
 ]
 BAD_SUBPROCESS = [c for c in BAD if c[0] in BAD_CLI]
 BAD_IN_PROCESS = [c for c in BAD if c[0] not in BAD_CLI]
@@ -89,7 +103,8 @@ HYDRA_BAD = [("telescope99m", ("telescope=99m",), "telescope"), ("controller_foo
 
 def with_short(overrides):
     touches_steps = any(o.startswith(("sim.steps=", "sim.burn_in=")) for o in overrides)
-    return (*(() if touches_steps else SHORT), *overrides)
+    flags = tuple(o for o in overrides if o.startswith("-"))           # -m before the overrides, as typed
+    return (*flags, *(() if touches_steps else SHORT), *(o for o in overrides if not o.startswith("-")))
 
 
 def jobs() -> dict[str, tuple[str, ...]]:
@@ -98,6 +113,11 @@ def jobs() -> dict[str, tuple[str, ...]]:
         "default": (f"sim.steps={STEPS}", f"sim.burn_in={BURN_IN}"),
         "steps0_40m": ("telescope=40m", "sim.steps=0"),
         "multirun": ("-m", "controller.gain=0.3,0.5", "sim.steps=100", "sim.burn_in=10"),
+        "short": ("sim.steps=10",),
+        "change_cli": ("atmosphere.change={at_step:20,r0:0.3,wind_scale:1.5}", "sim.steps=50", "sim.burn_in=10"),
+        "change_dotted": ("atmosphere.change.at_step=20", "atmosphere.change.r0=0.3",
+                          "atmosphere.change.wind_scale=1.5", "sim.steps=50", "sim.burn_in=10"),
+        "law_sweep": ("-m", "controller=etkf,letkf", "++controller.members=8", "sim.steps=30", "sim.burn_in=5"),
     }
     for name, overrides, _ in BAD_SUBPROCESS + HYDRA_BAD:
         if name == "cuda" and CUDA:
@@ -262,7 +282,41 @@ def test_unknown_preset_is_rejected_by_hydra(app_runs, name, overrides, group):
     assert not summaries(tmp)
 
 
+def test_a_short_run_halves_the_default_burn_in(app_runs):
+    tmp, proc = app_runs["short"]
+    assert proc.returncode == 0, proc.stderr
+    assert "aotorch: note: sim.burn_in = 5 " in proc.stdout
+    (summary,) = summaries(tmp)
+    assert json.loads(summary.read_text())["burn_in"] == 5
+
+
+def test_a_change_typed_on_the_command_line_runs(app_runs):
+    # the whole node and its dotted fields (a null change is created with its defaults) give the same run
+    got = []
+    for name in ("change_cli", "change_dotted"):
+        tmp, proc = app_runs[name]
+        assert proc.returncode == 0, proc.stderr
+        (summary,) = summaries(tmp)
+        got.append(json.loads(summary.read_text()))
+    assert got[0]["coherent_energy"] == got[1]["coherent_energy"]
+    assert got[0]["setup_id"] == got[1]["setup_id"] != app_runs_setup(app_runs)
+
+
+def app_runs_setup(app_runs) -> str:
+    """setup_id of the stationary default run (a change must change it)."""
+    (summary,) = summaries(app_runs["default"][0])
+    return json.loads(summary.read_text())["setup_id"]
+
+
 # ---------------------------------------------------------------------------------------------- multirun
+
+
+def test_a_sweep_over_laws_names_its_jobs_without_override_grammar(app_runs):
+    tmp, proc = app_runs["law_sweep"]
+    assert proc.returncode == 0, proc.stderr
+    names = sorted(p.parent.name for p in summaries(tmp / "multi"))
+    assert names == [f"{j}_controller.members=8,controller={law},sim.burn_in=5,sim.steps=30"
+                     for j, law in enumerate(("etkf", "letkf"))], names
 
 
 def test_multirun_sweep_writes_one_summary_per_job(app_runs):
@@ -275,3 +329,42 @@ def test_multirun_sweep_writes_one_summary_per_job(app_runs):
     for s in runs:
         assert s["steps"] == 100 and s["burn_in"] == 10 and 0 < s["coherent_energy"] <= 1
     assert not (tmp / "run").exists()                               # a sweep writes only under its sweep dir
+
+
+# ---------------------------------------------------------------------------------------------- TensorBoard hparams
+
+
+def _hparam_keys(folder: Path) -> set[str]:
+    """The hparams of the session start info that the run wrote into ``folder``'s TensorBoard files."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    keys: set[str] = set()
+    for path in glob.glob(str(folder / "events.out.tfevents.*")):
+        for event in EventFileLoader(path).Load():
+            for value in event.summary.value:
+                if value.metadata.plugin_data.plugin_name == "hparams":
+                    data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
+                    if data.HasField("session_start_info"):
+                        keys |= set(data.session_start_info.hparams)
+    return keys
+
+
+def test_every_law_writes_the_same_hparams(tmp_path, default_run):
+    # TensorBoard's HParams table of a logdir with several laws takes its columns from one run's keys: every run
+    # writes the union of every law's fields, the model and the profiler, so a frozen_flow KF and an AR1 KF differ
+    from aotorch.controllers import CONTROLLERS
+    from aotorch.run import hparams
+
+    runs = {law: load_run(tmp_path / "cache", [f"controller={law}"]) for law in CONTROLLERS}
+    keys = {law: set(hparams(run)) for law, run in runs.items()}
+    assert all(k == keys["kf"] for k in keys.values())
+    assert {"model.driving_noise", "model.ar1", "profiler", "dtype", "burn_in", "controller.gain",
+            "controller.members", "controller.mode"} <= keys["kf"]
+    integrator, etkf = hparams(runs["integrator"]), hparams(runs["etkf"])
+    assert math.isnan(integrator["controller.members"])
+    assert etkf["controller.members"] == runs["etkf"].controller.members
+    assert integrator["model.driving_noise"] == "" and etkf["model.driving_noise"] == "frozen_flow"
+    ar1 = hparams(load_run(tmp_path / "cache", ["controller=kf", "model=ar1"]))
+    assert ar1["model.driving_noise"] == "ar1" != hparams(runs["kf"])["model.driving_noise"]
+    assert _hparam_keys(default_run[0]) == keys["integrator"]          # what the run itself wrote

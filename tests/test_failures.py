@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 from conftest import REPO
 
 FAST = ["sim.progress=false", "sim.cache_dir=null", "sim.threads=1"]
@@ -30,11 +31,17 @@ def _one_line(stderr):
     return lines[0]
 
 
+def _default_sigint() -> None:
+    """In the child: Ctrl-C's default handler, which Python turns into KeyboardInterrupt. A suite run as a
+    background job (``pytest &``) has SIGINT ignored, children inherit that, and Python then installs no handler."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_prints_one_line_and_exits_130(tmp_path):
     run_dir = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "aotorch", f"hydra.run.dir={run_dir}", "sim.steps=1000000",
                              "sim.log_interval=20", *FAST], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     deadline = time.time() + 120
     while not glob.glob(str(run_dir / "events.out.tfevents.*")) and time.time() < deadline:
         time.sleep(0.2)
@@ -125,9 +132,12 @@ def test_divergence_watch_rules():
         off.check(20, nan, ol)
 
 
-def test_a_diverged_job_does_not_stop_its_sweep(tmp_path):
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_a_diverged_job_does_not_stop_its_sweep(tmp_path, launcher):
+    # joblib's jobs run in worker processes: the count must reach the process that launched the sweep
     sweep = tmp_path / "sweep"
-    proc = _app(["-m", f"hydra.sweep.dir={sweep}", "controller.gain=1.2,0.4", "sim.steps=600"])
+    proc = _app(["-m", f"hydra.sweep.dir={sweep}", "controller.gain=1.2,0.4", "sim.steps=600",
+                 f"hydra/launcher={launcher}"])
     assert proc.returncode == 1
     errors = [line for line in proc.stderr.splitlines() if line.startswith("aotorch: error:")]
     assert len(errors) == 2 and "job 0 (" in errors[0] and "diverged" in errors[0], proc.stderr

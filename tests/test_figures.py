@@ -212,3 +212,34 @@ def test_draw_geometry_without_matplotlib_is_a_config_error(monkeypatch, tmp_pat
                         find_spec(name, *a))
     with pytest.raises(ConfigError, match=r"^sim.draw_geometry: needs matplotlib: pip install 'aotorch\[plots\]'$"):
         parse_config(compose(["sim.steps=0", "sim.draw_geometry=true", f"sim.cache_dir={tmp_path}"]))
+
+
+# ---------------------------------------------------------------------------------------------- titles and axes
+
+
+def test_energy_title_names_each_distinct_change_and_the_window():
+    from aotorch.figures import EnergyTrace, energy_title
+
+    def trace(change, ramp=0):
+        return EnergyTrace("kf", "8m", np.arange(3), np.ones(3), 1, ramp, change)
+
+    title = energy_title([trace("r0 0.525 -> 0.35 m at frame 1"), trace("noise 0.1 -> 1 rad^2 per slope at frame 1"),
+                          trace("r0 0.525 -> 0.35 m at frame 1"), trace("")], window=20)
+    assert title.splitlines() == ["coherent energy per frame: noise 0.1 -> 1 rad^2 per slope at frame 1; "
+                                  "r0 0.525 -> 0.35 m at frame 1",
+                                  "dashed: the change; each curve a trailing 20-frame mean"]
+    assert "shaded: its ramp" in energy_title([trace("r0 0.525 -> 0.35 m ramped over frames 1-3", ramp=2)], 50)
+
+
+def test_loss_axis_plots_the_fraction_in_percent_and_says_so():
+    """rows.csv holds loss_vs_kf = 0.25 (a fraction); the figure plots 25 on an axis labelled in %."""
+    pytest.importorskip("matplotlib")
+    from aotorch.figures import loss_figure, pyplot
+
+    fig = loss_figure([{"controller": "etkf", "members": 16, "telescope": "8m", "loss_vs_kf": 0.25}], "kf")
+    ax = fig.axes[0]
+    curve = next(line for line in ax.lines if line.get_marker() == "o")
+    assert list(curve.get_ydata()) == [25.0]
+    assert ax.get_ylabel() == "loss against the KF, (E_KF - E) / E_KF in %"
+    assert "rows.csv: loss_vs_kf as a fraction" in ax.get_title()
+    pyplot().close(fig)

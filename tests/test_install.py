@@ -6,8 +6,10 @@ import glob
 import shutil
 import subprocess
 import sys
+import sysconfig
 import venv
 import zipfile
+from pathlib import Path
 
 from conftest import REPO
 
@@ -23,8 +25,14 @@ def test_the_wheel_ships_the_configs_and_runs_from_another_directory(tmp_path):
     for path in (REPO / "conf").rglob("*.yaml"):
         assert f"aotorch/conf/{path.relative_to(REPO / 'conf')}" in names, path
     env_dir = tmp_path / "venv"
-    venv.create(env_dir, system_site_packages=True, with_pip=False)     # torch etc. from this interpreter
     python = str(env_dir / "bin" / "python")
+    # torch etc. from the test environment's own site-packages (a .pth file adds them after the new venv's own),
+    # not the base Python's: a fresh machine's base Python has none of them (system_site_packages would hide that)
+    venv.create(env_dir, system_site_packages=False, with_pip=False)
+    purelib = subprocess.run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    ours = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
+    (Path(purelib) / "aotorch-test-deps.pth").write_text("".join(f"{p}\n" for p in sorted(ours)))
     subprocess.run([python, "-m", "pip", "install", "--no-deps", "-q", wheel], check=True, capture_output=True,
                    timeout=300)
     elsewhere = tmp_path / "elsewhere"

@@ -196,13 +196,16 @@ def test_grid_sweeper_runs_each_composed_experiment_once():
 def test_threads_per_job_follow_the_launcher():
     from omegaconf import OmegaConf
 
-    from aotorch.__main__ import launcher_threads
+    from aotorch.__main__ import launcher_share
 
     cores = default_threads()
-    threads = lambda **launcher: launcher_threads(OmegaConf.create(launcher))     # noqa: E731
-    assert threads() == cores                                          # the basic launcher: one job at a time
-    assert threads(n_jobs=2) == max(1, cores // 2)
-    assert threads(n_jobs=-1) == 1                                     # joblib's default: a job per core
-    assert threads(n_jobs=-2) == max(1, cores // max(1, cores - 1))    # all cores but one run jobs
-    assert threads(cpus_per_task=3, n_jobs=8) == 3                     # submitit: the job's own CPUs
-    assert threads(cpus_per_task=None) == cores
+    share = lambda **launcher: launcher_share(OmegaConf.create(launcher))     # noqa: E731
+    # (intra-op threads, eigendecomposition workers): one intra-op thread on a shared machine, workers <= cores
+    assert share() == (1, cores)                                       # the basic launcher: one job at a time
+    assert share(n_jobs=2) == (1, max(1, cores // 2))
+    assert share(n_jobs=-1) == (1, 1)                                  # joblib's default: a job per core
+    assert share(n_jobs=-2) == (1, max(1, cores // max(1, cores - 1)))  # all cores but one run jobs
+    assert share(cpus_per_task=3, n_jobs=8) == (3, 3)                  # a Slurm job: its own CPUs
+    assert share(cpus_per_task=None) == (1, cores)
+    local = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.LocalLauncher"
+    assert share(_target_=local) == (1, 1)                             # submitit_local starts every job at once

@@ -1,5 +1,8 @@
 """Tests of aotorch.linalg against independent truths (numpy Kalman update, scipy DARE)."""
 
+import threading
+import time
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -402,23 +405,36 @@ def test_threaded_eigh_equals_single_call(monkeypatch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("workers", [2, 3])
-def test_threaded_eigh_is_the_chunk_calls_bit_for_bit(dtype, workers):
-    # at the LETKF's sizes LAPACK's bits depend on where a matrix lies (its address modulo 64 bytes): each matrix,
-    # whichever thread takes it, must come out as in the one-thread call on its contiguous chunk
+@pytest.mark.parametrize("workers", [1, 2, 3])
+@pytest.mark.parametrize("delays", [False, True])
+def test_threaded_eigh_is_the_one_thread_call_bit_for_bit(dtype, workers, delays, monkeypatch):
+    # whichever thread takes a matrix, and in whatever order (random delays injected into the workers), each
+    # matrix must come out as in the one-thread call on the whole batch: its slot fixes the bits (LAPACK's kernels
+    # may depend on a matrix's address; on some CPUs they do, on others not: the promise holds on both)
+    import random
+
+    import aotorch.linalg as linalg
     X = torch.randn(25, 197, 240, generator=torch.Generator().manual_seed(5), dtype=dtype)
     A = X @ X.mT / 240 + torch.eye(197, dtype=dtype)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        parts = [torch.linalg.eigh(chunk) for chunk in A.tensor_split(workers)]
-        alone = [torch.linalg.eigh(a)[1] for a in A]
+        d0, V0 = torch.linalg.eigh(A)
     finally:
         torch.set_num_threads(threads)
-    d0, V0 = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-    assert sum(not torch.equal(v, v0) for v, v0 in zip(alone, V0)) > 0     # the placement matters here
+    if delays:
+        solve, pause, taken = linalg._eigh_into, random.Random(workers), []
+
+        def slow(a, d, V):
+            time.sleep(pause.uniform(0, 0.004))
+            taken.append(threading.get_ident())
+            solve(a, d, V)
+
+        monkeypatch.setattr(linalg, "_eigh_into", slow)
     d, V = batched_eigh(A, workers)
     assert torch.equal(d, d0) and torch.equal(V, V0) and V.stride() == V0.stride()
+    if delays:
+        assert len(taken) == 25 and len(set(taken)) == workers       # every worker took matrices
     atol = 1e-4 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(V @ torch.diag_embed(d) @ V.mT, A, rtol=0, atol=atol)
 

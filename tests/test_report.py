@@ -148,3 +148,134 @@ def test_no_results_is_one_line_on_stderr(tmp_path, capsys):
     assert main([str(tmp_path / "nothing")]) == 2
     out, err = capsys.readouterr()
     assert out == "" and err.startswith("aotorch.report: error: no summary.json under ") and err.count("\n") == 1
+
+
+# ---------------------------------------------------------------------------------------------- issue: reruns, %
+
+
+def _write_job(root, name, summary=None, overrides=()):
+    """_job with the composed config of ``python -m aotorch <overrides>`` as its .hydra/config.yaml."""
+    from omegaconf import OmegaConf
+
+    from aotorch.config import compose
+
+    job = _job(root, name, summary)
+    (job / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(compose(list(overrides))))
+    return job
+
+
+def _cells(line: str) -> list[str]:
+    """The cells of a markdown table line."""
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def test_identical_reruns_of_the_reference_say_why_there_is_no_loss_figure(tmp_path, capsys):
+    """Three KF runs of one setup (e.g. a sweep that lists the KF in two grids): no row is paired, and the report
+    says so instead of silently drawing no figure; the path column tells the reruns apart."""
+    pytest.importorskip("matplotlib")
+    from aotorch.report import main
+
+    kfs = [_job(tmp_path, f"{i}_kf", _row("kf", 0.8, model="ar1")) for i in range(3)]
+    for i, m in enumerate((16, 64)):
+        _job(tmp_path, f"{i + 3}_etkf", _row("etkf", 0.6, model="ar1", members=m))
+    assert main([str(tmp_path), "--plot"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert ("aotorch.report: no loss figure: 3 kf runs share one setup (identical reruns?); keep one per setup or "
+            "pass a folder per sweep") in out
+    assert not (tmp_path / "report" / "loss_vs_members.png").exists()
+    assert _cells(out[0])[0] == "telescope" and _cells(out[0])[-2:] == ["note", "path"]
+    assert [_cells(line)[-1] for line in out if "| kf |" in line] == [str(job) for job in kfs]
+    assert (tmp_path / "report" / "rows.csv").read_text().splitlines()[0].split(",").count("path") == 1
+    for mode in ("stale", "retune"):            # two KF modes on one setup are no reruns: the line names them
+        _job(tmp_path / "modes", f"kf_{mode}", _row("kf", 0.8, model="ar1", kf_mode=mode))
+    _job(tmp_path / "modes", "etkf", _row("etkf", 0.6, model="ar1", members=16))
+    assert main([str(tmp_path / "modes"), "--plot"]) == 0
+    assert ("aotorch.report: no loss figure: 2 kf runs share one setup (kf retune, kf stale): no unique reference"
+            in capsys.readouterr().out.splitlines())
+
+
+def test_no_reference_run_says_why_there_is_no_loss_figure(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from aotorch.report import main
+
+    _job(tmp_path, "0_etkf", _row("etkf", 0.6, model="ar1", members=16))
+    assert main([str(tmp_path), "--plot"]) == 0
+    assert ("aotorch.report: no loss figure: no kf run, so no run has a loss against kf (--reference names another "
+            "law)") in capsys.readouterr().out.splitlines()
+
+
+def test_the_loss_column_is_a_fraction_and_says_so(tmp_path, capsys):
+    from aotorch.report import main
+
+    _job(tmp_path, "0_kf", _row("kf", 0.8, model="ar1"))
+    _job(tmp_path, "1_etkf", _row("etkf", 0.6, model="ar1", members=16))
+    assert main([str(tmp_path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    etkf, header = (_cells(next(line for line in out if "| etkf |" in line)), _cells(out[0]))
+    assert float(etkf[header.index("loss_vs_kf")]) == pytest.approx(0.25)        # (0.8 - 0.6) / 0.8, not 25
+    assert "loss_vs_kf: (E_kf - E) / E_kf as a fraction (0.01 = 1 %; the loss figure plots it in %)" in out
+
+
+def test_failed_jobs_are_marked_on_the_loss_figure(tmp_path):
+    """A diverged ETKF at m = 64 (no summary.json) is an 'x' at m = 64 in the ETKF curve's colour, not a point
+    silently missing; jobs without members or with an unreadable config are skipped."""
+    pytest.importorskip("matplotlib")
+    from aotorch.figures import FAILED_LABEL, loss_figure, pyplot
+    from aotorch.report import failed_points, load, missing_jobs, with_loss
+
+    _job(tmp_path, "0_kf", _row("kf", 0.8, model="ff", driving_noise="frozen_flow"))
+    _job(tmp_path, "1_etkf", _row("etkf", 0.6, model="ff", members=16, driving_noise="frozen_flow"))
+    _write_job(tmp_path, "2_etkf", overrides=["controller=etkf", "controller.members=64"])
+    _write_job(tmp_path, "3_integrator", overrides=["controller=integrator"])
+    (_job(tmp_path, "4_etkf") / ".hydra" / "config.yaml").write_text("controller: [unclosed\n")
+    failed = failed_points(missing_jobs([str(tmp_path)]))
+    assert [(p["controller"], p["members"], p["telescope"], p["noise_variance"]) for p in failed] == [
+        ("etkf", 64, "8m", 0.1)]
+    fig = loss_figure(with_loss(load([str(tmp_path)]), "kf"), "kf", failed)
+    ax = fig.axes[0]
+    curve = next(line for line in ax.lines if line.get_marker() == "o")
+    marks = [line for line in ax.lines if line.get_marker() == "x" and len(line.get_xdata())]
+    assert [list(line.get_xdata()) for line in marks] == [[64]] and marks[0].get_color() == curve.get_color()
+    assert FAILED_LABEL in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["16", "64"]
+    pyplot().close(fig)
+
+
+# ---------------------------------------------------------------------------------------------- non-stationary
+
+
+@pytest.mark.parametrize("experiment, words", [
+    ("nonstationary_sweep", "r0 0.525 -> 0.35 m, wind x1.5 at frame 1500"),
+    ("nonstationary_drift_sweep", "r0 0.525 -> 0.35 m ramped over frames 0-4000"),
+    ("nonstationary_noise_sweep", "noise 0.1 -> 1 rad^2 per slope at frame 1500")])
+def test_the_change_is_described_from_the_run_config(experiment, words):
+    from aotorch.config import compose
+    from aotorch.report import describe_change
+
+    assert describe_change(compose([f"experiment={experiment}"])) == words
+
+
+def test_the_energy_figure_names_the_change_and_the_window(tmp_path):
+    """The flux-drop sweep's figure says what changed (read from the run's .hydra/config.yaml), not 'the
+    turbulence change', and that E_k is a trailing 50-frame mean."""
+    pytest.importorskip("matplotlib")
+    from torch.utils.tensorboard import SummaryWriter
+
+    from aotorch.figures import energy_figure, pyplot
+    from aotorch.report import energy_traces, load
+
+    changed = _write_job(tmp_path, "0_kf", _row("kf", 0.5, model="ff"), ["experiment=nonstationary_noise_sweep",
+                                                                         "controller=kf"])
+    stationary = _write_job(tmp_path, "1_kf", _row("kf", 0.6, model="ff"), ["controller=kf"])
+    for job in (changed, stationary):
+        writer = SummaryWriter(log_dir=str(job))
+        for k in range(40):
+            writer.add_scalar("coherent_energy/frame", 0.5, k)
+        writer.close()
+    traces = energy_traces(load([str(tmp_path)]))        # the stationary run: no trace
+    assert [(t.change, t.change_at) for t in traces] == [("noise 0.1 -> 1 rad^2 per slope at frame 1500", 1500)]
+    fig = energy_figure(traces)
+    title = fig.get_suptitle()
+    assert "noise 0.1 -> 1 rad^2 per slope at frame 1500" in title and "turbulence" not in title
+    assert "trailing 50-frame mean" in title and "trailing 50-frame mean" in fig.axes[0].get_ylabel()
+    pyplot().close(fig)

@@ -6,10 +6,12 @@ from dataclasses import dataclass
 
 import torch
 
-from ..linalg import SOLVERS, apply_transform, ensemble_gram, square_root
+from ..linalg import SOLVERS, apply_transform, ensemble_gram, get_workers, square_root
 from ..rng import NormalStream
 from ..schema import bounded, described, one_of
 from .base import Controller, DivergenceError, KalmanTypeConfig, PseudoOpenLoop
+
+PARALLEL_EIGH_WORK = 2 ** 22       # batch m^3 from which the eigendecompositions go to worker threads
 
 
 @dataclass
@@ -163,12 +165,14 @@ class ETKF(Controller):
             return apply_transform(Xf, w, W)
 
     def eigh_workers(self, batch: int) -> int | None:
-        """On a CPU with t > 1 torch threads a batch of ``batch`` >= 2 eigendecompositions is spread over t threads
-        of one LAPACK thread each (:func:`aotorch.linalg.batched_eigh`): measured 1.3-1.5x faster than threading
-        inside each 197 x 197 solve on 2 cores (README); None elsewhere (one matrix, the global ETKF's, is solved
-        on all threads, and its driving noise is drawn in line: beside 2-thread kernels a prefetch stalls them)."""
-        threads = torch.get_num_threads()
-        return threads if self.plant.device.type == "cpu" and threads > 1 and batch > 1 else None
+        """The threads that the batch of ``batch`` m x m eigendecompositions is spread over on a CPU
+        (:func:`aotorch.linalg.batched_eigh`, one LAPACK thread each, the same bits for any count): the process's
+        :func:`aotorch.linalg.get_workers` when that is > 1 and the batch's work, batch m^3, is at least
+        ``PARALLEL_EIGH_WORK`` (below it the threads cost more than they save: docs/speed); None elsewhere (one
+        call on torch's threads: the global ETKF's one matrix, small batches, other devices)."""
+        workers = get_workers()
+        big = batch > 1 and batch * self.m ** 3 >= PARALLEL_EIGH_WORK
+        return workers if self.plant.device.type == "cpu" and workers > 1 and big else None
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
         n = self.n_act

@@ -7,4 +7,3 @@ speeds: [7.5, 12.5, 15.0]  # m/s
 directions: [0.0, 90.0, 45.0]   # deg from +x (not given by the paper)
 fractions: [0.5, 0.17, 0.33]    # relative Cn2
 frequency: 500.0           # Hz
-change: null               # non-stationary event: {at_step, r0, wind_scale, ramp_steps}

@@ -4,6 +4,7 @@
 defaults:
   - paper_8m
   - override /hydra/sweeper: aotorch_grid
+  - override /hydra/launcher: joblib   # one job per core, one thread each (hydra/launcher=basic: one at a time)
 hydra:
   sweeper:
     params:

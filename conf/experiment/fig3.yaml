@@ -6,6 +6,7 @@ defaults:
   - paper_16m
   - override /noise: mid
   - override /hydra/sweeper: aotorch_grid
+  - override /hydra/launcher: joblib   # one job per core, one thread each (hydra/launcher=basic: one at a time)
 hydra:
   sweeper:
     params:

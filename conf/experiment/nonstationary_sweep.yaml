@@ -5,6 +5,7 @@
 defaults:
   - nonstationary
   - override /hydra/sweeper: aotorch_grid
+  - override /hydra/launcher: joblib   # one job per core, one thread each (hydra/launcher=basic: one at a time)
 hydra:
   sweeper:
     params:
