@@ -36,11 +36,13 @@ from .linalg import (
     apply_transform,
     ensemble_gram,
     etkf_analysis,
+    get_workers,
     newton_schulz_root,
+    set_workers,
     square_root,
 )
 from .metrics import residual_variance
-from .run import build_run
+from .run import build_run, default_threads
 from .schema import ConfigError
 from .timing import Stages, sync
 
@@ -166,7 +168,8 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     iterations = int(newton_schulz_root(A, prior)[1].max()) if solver == "newton_schulz" else 0
     flops = analysis_flops(B, n_rows, p_rows, members, solver, iterations=iterations)
     row = {"telescope": telescope, "law": law, "members": members, "device": str(dev), "dtype": dtype,
-           "solver": solver, "threads": torch.get_num_threads(), "domains": B, "n_rows": n_rows, "p_rows": p_rows,
+           "solver": solver, "threads": torch.get_num_threads(), "workers": get_workers(), "domains": B,
+           "n_rows": n_rows, "p_rows": p_rows,
            "domains_per_side": ctrl.cfg.domains_per_side if law == "letkf" else None,
            "build_s": build_s, "step_ms": statistics.median(step_ms), "analysis_ms": analysis_ms,
            "kernels_ms": kernel_ms, "stages_ms": stages_ms, "analysis_gflop": flops / 1e9,
@@ -238,6 +241,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--workers", type=int, default=None, help="threads of the batched eigendecompositions, as the "
+                    "app's sim.workers (default: the cores)")
     ap.add_argument("--warmup", type=int, default=3, help="untimed steps first (default 3)")
     ap.add_argument("--repeats", type=int, default=20, help="timed steps, median reported (default 20)")
     ap.add_argument("--no-loops", action="store_true", help="skip the per-domain loops (torch, numpy)")
@@ -254,14 +259,16 @@ def main(argv=None) -> int:
             raise ConfigError(f"--laws: must list etkf and/or letkf, got {args.laws!r}")
         if args.solver not in SOLVERS:
             raise ConfigError(f"--solver: must be one of {', '.join(SOLVERS)}, got {args.solver!r}")
-        if args.members < 2 or args.repeats < 1 or args.warmup < 0 or (args.threads is not None and args.threads < 1):
-            raise ConfigError("--members must be >= 2, --repeats >= 1, --warmup >= 0, --threads >= 1")
+        if args.members < 2 or args.repeats < 1 or args.warmup < 0 or any(
+                n is not None and n < 1 for n in (args.threads, args.workers)):
+            raise ConfigError("--members must be >= 2, --repeats >= 1, --warmup >= 0, --threads and --workers >= 1")
         sides = [d.strip() for d in args.domains_per_side.split(",") if d.strip()]
         if not all(d.isdigit() and int(d) >= 1 for d in sides):
             raise ConfigError(f"--domains-per-side: must list integers >= 1, got {args.domains_per_side!r}")
         partitions = [int(d) for d in sides] or [None]
         if args.threads:
             torch.set_num_threads(args.threads)
+        set_workers(args.workers or default_threads())
         configs = len(telescopes) * sum(len(partitions) if law == "letkf" else 1 for law in laws)
         print(f"aotorch.bench: building and timing {configs} configurations "
               f"(40 m: about 20 s each with loops, once its offline results are cached)", file=sys.stderr, flush=True)

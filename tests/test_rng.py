@@ -8,6 +8,7 @@ import torch
 from conftest import build_run, load_run
 
 from aotorch.geometry import build_geometry
+from aotorch.linalg import get_workers, set_workers
 from aotorch.rng import NormalStream
 from aotorch.samplers import CirculantSampler
 from aotorch.turbulence_model import von_karman_fn
@@ -107,11 +108,11 @@ def test_pruned_fft_is_fft2_at_the_actuators(geom8):
 
 
 def test_ensemble_law_identical_with_and_without_prefetch(cache_dir):
-    """The 8 m LETKF on the same slopes, 2 torch threads (eigh split over workers: the prefetch is on) and with
-    the prefetch disabled: the same commands, bit for bit."""
-    run = load_run(cache_dir, ["controller=letkf", "controller.members=16"])
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
+    """The 8 m LETKF on the same slopes, its eigh split over 2 workers (9 domains of 128 members: above the law's
+    threshold, so the prefetch is on) and with the prefetch disabled: the same commands, bit for bit."""
+    run = load_run(cache_dir, ["controller=letkf", "controller.members=128"])
+    workers = get_workers()
+    set_workers(2)
     try:
         commands = []
         for enabled in (True, False):
@@ -122,7 +123,7 @@ def test_ensemble_law_identical_with_and_without_prefetch(cache_dir):
             assert ctrl.normals.served == (6 if enabled else 0)
             commands.append(torch.stack(u))
     finally:
-        torch.set_num_threads(threads)
+        set_workers(workers)
     assert torch.equal(*commands)
 
 
