@@ -185,3 +185,23 @@ def test_unusable_cache_dir_is_a_config_error(tmp_path):
     afile.write_text("x")
     with pytest.raises(ConfigError, match=r"^sim\.cache_dir: .* is a file"):
         build_system(load_run(afile, T4))
+
+
+def test_the_default_cache_is_one_folder_per_user(monkeypatch, tmp_path):
+    # the CLI and the API share it, whatever the working directory (no ./runs/cache left behind)
+    from aotorch.cache import cache_directory
+
+    monkeypatch.delenv("AOTORCH_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_directory("user") == str(tmp_path / "xdg" / "aotorch")
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_directory("user") == str(tmp_path / "home" / ".cache" / "aotorch")
+    monkeypatch.setenv("AOTORCH_CACHE_DIR", str(tmp_path / "mine"))
+    assert cache_directory("user") == str(tmp_path / "mine")
+    assert cache_directory("~/x") == str(tmp_path / "home" / "x") and cache_directory(None) is None
+    monkeypatch.chdir(tmp_path)
+    run = parse_config(compose(["sim.steps=0"]))
+    assert run.sim.cache_dir == "user"
+    build_system(run)
+    assert (tmp_path / "mine").is_dir() and not (tmp_path / "runs").exists()

@@ -209,3 +209,37 @@ def test_threads_per_job_follow_the_launcher():
     assert share(cpus_per_task=None) == (1, cores)
     local = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.LocalLauncher"
     assert share(_target_=local) == (1, 1)                             # submitit_local starts every job at once
+
+
+def test_core_slots_hold_jobs_to_the_cores(tmp_path):
+    # submitit_local starts every job at once: a job waits for core slots, so jobs x threads <= cores
+    import threading
+    import time
+
+    from aotorch.__main__ import core_slots
+
+    cores, events = default_threads(), []
+
+    def job(name: str) -> None:
+        with core_slots(str(tmp_path), 1):
+            events.append(("start", name))
+            time.sleep(0.3)
+            events.append(("end", name))
+
+    with core_slots(str(tmp_path), cores):                  # a job holding every core
+        waiting = threading.Thread(target=job, args=("late",))
+        waiting.start()
+        time.sleep(0.6)
+        assert events == []                                 # no slot free: the second job waits
+    waiting.join(timeout=30)
+    assert events == [("start", "late"), ("end", "late")]
+    jobs = [threading.Thread(target=job, args=(str(i),)) for i in range(cores + 1)]
+    for j in jobs:
+        j.start()
+    for j in jobs:
+        j.join(timeout=30)
+    running = peak = 0
+    for kind, _ in events[2:]:
+        running += 1 if kind == "start" else -1
+        peak = max(peak, running)
+    assert peak == cores                                    # never more jobs than cores at once
