@@ -107,7 +107,7 @@ def main(cfg: DictConfig) -> float:
     if hydra_cfg.mode == RunMode.RUN and is_sweep(hydra_cfg.sweeper):
         name = hydra_cfg.runtime.choices.get("experiment")
         preset = f"experiment={name}" if name else "this config"
-        fail(f"{preset} is a sweep (hydra.sweeper.grids): run it with -m, python -m aotorch -m {preset} ...")
+        fail(f"{preset} is a sweep (its hydra.sweeper): run it with -m, python -m aotorch -m {preset} ...")
     try:
         run = parse_config(cfg)
         if run.sim.burn_in_defaulted and 0 < run.sim.steps <= BURN_IN:

@@ -168,7 +168,7 @@ class ETKF(Controller):
         """The threads that the batch of ``batch`` m x m eigendecompositions is spread over on a CPU
         (:func:`aotorch.linalg.batched_eigh`, one LAPACK thread each, the same bits for any count): the process's
         :func:`aotorch.linalg.get_workers` when that is > 1 and the batch's work, batch m^3, is at least
-        ``PARALLEL_EIGH_WORK`` (below it the threads cost more than they save: docs/speed); None elsewhere (one
+        ``PARALLEL_EIGH_WORK`` (below it the threads cost more than they save: README, Speed); None elsewhere (one
         call on torch's threads: the global ETKF's one matrix, small batches, other devices)."""
         workers = get_workers()
         big = batch > 1 and batch * self.m ** 3 >= PARALLEL_EIGH_WORK
