@@ -205,3 +205,19 @@ def test_the_default_cache_is_one_folder_per_user(monkeypatch, tmp_path):
     assert run.sim.cache_dir == "user"
     build_system(run)
     assert (tmp_path / "mine").is_dir() and not (tmp_path / "runs").exists()
+
+
+def test_import_aotorch_loads_neither_hydra_nor_tensorboard():
+    # the numerics (etkf_analysis, ...) need torch only; compose / run_experiment import their modules when used
+    import subprocess
+    import sys
+
+    code = ("import sys, aotorch\n"
+            "heavy = sorted({m.split('.')[0] for m in sys.modules if m.startswith(('hydra', 'omegaconf', "
+            "'tensorboard', 'torch.utils.tensorboard'))})\n"
+            "assert heavy == [], heavy\n"
+            "assert aotorch.SOLVERS == ('eigh', 'cholesky', 'newton_schulz')\n"
+            "assert aotorch.compose(['sim.steps=0']).sim.steps == 0 and 'hydra' in sys.modules\n"
+            "assert set(aotorch.__all__) <= set(dir(aotorch))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
