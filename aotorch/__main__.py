@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import shutil
 import sys
 import threading
 import time
@@ -28,6 +29,14 @@ from .schema import ConfigError
 def fail(message: str, status: int = 2) -> None:
     print(f"aotorch: error: {message}", file=sys.stderr)
     sys.exit(status)
+
+
+def refuse(message: str, run_dir: str, mode: RunMode) -> None:
+    """A run refused before it started (exit 2): the folder Hydra made for it goes too when it holds nothing but
+    Hydra's own files (.hydra/ and the log), so nothing half-written is left behind (a sweep's folders stay)."""
+    if mode == RunMode.RUN and os.path.isdir(run_dir) and set(os.listdir(run_dir)) <= {".hydra", "__main__.log"}:
+        shutil.rmtree(run_dir, ignore_errors=True)
+    fail(message)
 
 
 def launcher_share(launcher: DictConfig) -> tuple[int, int]:
@@ -107,7 +116,8 @@ def main(cfg: DictConfig) -> float:
     if hydra_cfg.mode == RunMode.RUN and is_sweep(hydra_cfg.sweeper):
         name = hydra_cfg.runtime.choices.get("experiment")
         preset = f"experiment={name}" if name else "this config"
-        fail(f"{preset} is a sweep (its hydra.sweeper): run it with -m, python -m aotorch -m {preset} ...")
+        refuse(f"{preset} is a sweep (its hydra.sweeper): run it with -m, python -m aotorch -m {preset} ...", run_dir,
+               hydra_cfg.mode)
     try:
         run = parse_config(cfg)
         if run.sim.burn_in_defaulted and 0 < run.sim.steps <= BURN_IN:
@@ -120,16 +130,16 @@ def main(cfg: DictConfig) -> float:
             summary = run_experiment(run, run_dir, share)
     except (RiccatiError, DivergenceError) as err:
         if hydra_cfg.mode != RunMode.MULTIRUN:
-            fail(str(err))
+            refuse(str(err), run_dir, hydra_cfg.mode)       # a diverged run keeps its TensorBoard file
         # in a sweep a diverged law is a result (e.g. figure 3's LETKF without piston removal at small m): this
         # job writes no summary.json, aotorch.report lists it, the other jobs run
         line = f"aotorch: error: job {hydra_cfg.job.num} ({run_dir}): {err}"
         print(line, file=sys.stderr)
-        with open(os.path.join(run_dir, FAILED), "w") as f:     # counted at the sweep's end (SweepFailures)
+        with open(os.path.join(run_dir, FAILED), "w") as f:     # counted at the sweep's end (SweepEnd)
             f.write(line + "\n")
         return float("nan")
     except ConfigError as err:
-        fail(str(err))
+        refuse(str(err), run_dir, hydra_cfg.mode)
     except RunInterrupted as err:
         print(f"aotorch: interrupted at frame {err.frame} of {err.steps}; the TensorBoard file in {run_dir} holds "
               f"frames 0-{err.logged - 1}; no summary.json", file=sys.stderr)

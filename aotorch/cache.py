@@ -129,7 +129,8 @@ def announced(message: str, compute: Callable[[], Any]) -> Callable[[], Any]:
 
 
 USER_CACHE = "user"                # sim.cache_dir's default: the per-user cache folder below
-USER_CACHE_DOC = "$AOTORCH_CACHE_DIR, else $XDG_CACHE_HOME/aotorch, else ~/.cache/aotorch"
+# no "$" here: the text reaches --help, which Hydra renders as a string.Template
+USER_CACHE_DOC = "env AOTORCH_CACHE_DIR, else XDG_CACHE_HOME/aotorch, else ~/.cache/aotorch"
 
 
 def cache_directory(setting: str | None) -> str | None:

@@ -24,8 +24,8 @@ hydra:
       override_dirname:     # job folders are named by what changes the physics, not by bookkeeping paths
         exclude_keys: [sim.cache_dir, sim.progress, sim.threads, sim.workers, sim.log_interval, sim.image_interval]
   callbacks:
-    sweep_failures:         # the count of a sweep's failed jobs, exit 1 (aotorch/callbacks.py)
-      _target_: aotorch.callbacks.SweepFailures
+    sweep_end:              # the count of a sweep's failed jobs, exit 1; its core slots removed (aotorch/callbacks.py)
+      _target_: aotorch.callbacks.SweepEnd
   job_logging:              # aotorch's own log lines (build steps, timings) go to <run dir>/__main__.log only
     loggers:
       aotorch:

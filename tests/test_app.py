@@ -114,6 +114,7 @@ def jobs() -> dict[str, tuple[str, ...]]:
         "steps0_40m": ("telescope=40m", "sim.steps=0"),
         "multirun": ("-m", "controller.gain=0.3,0.5", "sim.steps=100", "sim.burn_in=10"),
         "short": ("sim.steps=10",),
+        "help": ("--help",),
         "change_cli": ("atmosphere.change={at_step:20,r0:0.3,wind_scale:1.5}", "sim.steps=50", "sim.burn_in=10"),
         "change_dotted": ("atmosphere.change.at_step=20", "atmosphere.change.r0=0.3",
                           "atmosphere.change.wind_scale=1.5", "sim.steps=50", "sim.burn_in=10"),
@@ -257,7 +258,7 @@ def test_bad_input_fails_with_one_clear_line(app_runs, name, overrides, field):
     assert any(f in lines[0] for f in fields), lines[0]
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
     assert not summaries(tmp), summaries(tmp)
-    assert not glob.glob(str(tmp / "run" / "events.out.tfevents.*"))
+    assert not (tmp / "run").exists(), list((tmp / "run").rglob("*"))        # nothing half-written: no run folder
 
 
 @pytest.mark.parametrize("name, overrides, field", BAD_IN_PROCESS, ids=[c[0] for c in BAD_IN_PROCESS])
@@ -280,6 +281,16 @@ def test_unknown_preset_is_rejected_by_hydra(app_runs, name, overrides, group):
     assert "Traceback" not in proc.stderr, proc.stderr
     assert group in proc.stderr
     assert not summaries(tmp)
+
+
+def test_help_lists_every_field(app_runs):
+    from aotorch.config import RunConfig
+    _, proc = app_runs["help"]
+    assert proc.returncode == 0, proc.stderr
+    for group in ("telescope", "atmosphere", "wfs", "dm", "sim", "model", "profiler"):
+        schema = RunConfig.__dataclass_fields__[group].default_factory
+        for name in schema.__dataclass_fields__:
+            assert f"    {group}.{name} (" in proc.stdout, f"{group}.{name}"
 
 
 def test_a_short_run_halves_the_default_burn_in(app_runs):
