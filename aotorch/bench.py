@@ -128,12 +128,7 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     HX = plant.fried.apply(f.X[n:])
 
     def analysis():
-        # the analysis alone, without starting the driving-noise prefetch the step overlaps with it
-        ctrl.normals.enabled = False
-        try:
-            ctrl.transform(f.X[n:], HX, y, f.a)
-        finally:
-            ctrl.normals.enabled = True
+        ctrl.transform(f.X[n:], HX, y, f.a)
 
     # steps and analyses interleaved, so that both medians see the same machine (its speed drifts by up to 1.5x)
     step_ms, analysis_ms = [], []

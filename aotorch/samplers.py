@@ -14,7 +14,6 @@ import torch
 from scipy.fft import next_fast_len
 
 from .geometry import Geometry
-from .rng import NormalStream, randn
 
 CovarianceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 SAMPLER_METHODS = ("auto", "fft", "cholesky")
@@ -102,20 +101,9 @@ class CirculantSampler:
         dc = (rc[:, None, 1] - rc[None, :, 1]) % self.T
         return torch.as_tensor(self._c_emb[dr, dc], device=device, dtype=dtype)
 
-    def normals_shape(self, m: int) -> tuple[tuple[int, ...], torch.dtype]:
-        """(shape, dtype) of the standard normals one :meth:`sample` of m members draws."""
-        if self.method == "cholesky":
-            return (len(self._rc), m), self.dtype
-        return ((m + 1) // 2, self.T, self.T), self._complex
-
-    def prefetch(self, m: int, stream: NormalStream) -> None:
-        """Start drawing the normals of the next :meth:`sample` of m members from ``stream`` ahead."""
-        stream.prefetch(*self.normals_shape(m))
-
-    def sample(self, m: int, generator: torch.Generator | NormalStream, scale: float = 1.0) -> torch.Tensor:
-        """scale times m independent draws of N(0, covariance) -> [n_act, m] (``scale * sample(m)`` bit for bit).
-
-        ``generator``: a torch.Generator or a :class:`aotorch.rng.NormalStream` of one (the same numbers)."""
+    def sample(self, m: int, generator: torch.Generator, scale: float = 1.0) -> torch.Tensor:
+        """scale times m independent draws of N(0, covariance) -> [n_act, m] (``scale * sample(m)`` bit for bit),
+        from ``generator``'s standard normals: [n_act, m] real (Cholesky) or [(m + 1) / 2, T, T] complex (FFT)."""
         if self.method == "cholesky":
             if self._chol is None:
                 # the covariance rounded to the sample dtype, factorised in float64, the factor rounded back
@@ -123,13 +111,14 @@ class CirculantSampler:
                 jitter = 1e-12 * float(cov.diagonal().mean())
                 eye = torch.eye(cov.shape[0], device=self.device, dtype=torch.float64)
                 self._chol = torch.linalg.cholesky(cov + jitter * eye).to(self.dtype)
-            xi = randn(generator, *self.normals_shape(m), self.device)
+            xi = torch.randn(len(self._rc), m, generator=generator, device=self.device, dtype=self.dtype)
             z = self._chol @ xi
             return z if scale == 1.0 else torch.mul(z, scale)
         h = (m + 1) // 2
         # complex normals with E|xi|^2 = 1 (real and imaginary parts of variance 1/2, hence sqrt(2) in
         # _sqrt_lam_2): one draw of 2 T^2 values is cheaper than two real ones
-        xi = randn(generator, *self.normals_shape(m), self.device).mul_(self._sqrt_lam_2)
+        xi = torch.randn(h, self.T, self.T, generator=generator, device=self.device, dtype=self._complex)
+        xi.mul_(self._sqrt_lam_2)
         e = torch.fft.fft(xi, dim=-1)[..., : self._cols]
         e = torch.fft.fft(e, dim=-2)[:, : self._rows].reshape(h, -1).index_select(1, self._flat)   # [h, n_act]
         # member 2j is the real part of field j, member 2j + 1 its imaginary part

@@ -28,7 +28,6 @@ import torch
 
 from .atmosphere import von_karman_covariance
 from .geometry import Geometry
-from .rng import NormalStream
 from .samplers import CirculantSampler, CovarianceFn
 
 DRIVING_NOISE = ("ar1", "frozen_flow")
@@ -167,11 +166,7 @@ class TurbulenceModel:
         """Q [n_act, n_act] in force (float64, CPU)."""
         return self.driving_factor * self.driving.covariance()
 
-    def prefetch_driving(self, m: int, stream: NormalStream) -> None:
-        """Start drawing the normals of the next :meth:`sample_driving` of m members from ``stream`` ahead."""
-        self.driving.prefetch(m, stream)
-
-    def sample_driving(self, m: int, generator: torch.Generator | NormalStream) -> torch.Tensor:
+    def sample_driving(self, m: int, generator: torch.Generator) -> torch.Tensor:
         """V ~ N(0, Q) [n_act, m]."""
         return self.driving.sample(m, generator, math.sqrt(self.driving_factor))
 

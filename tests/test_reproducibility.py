@@ -1,6 +1,6 @@
 """No result depends on scheduling: the same fixed-seed run gives the same bits whatever the number of worker
 threads of the batched eigendecompositions, the order in which they take their matrices (random delays injected
-into the workers and into the driving-noise draw ahead), or the load. The intra-op thread count ``sim.threads`` is
+into the workers), or the load. The intra-op thread count ``sim.threads`` is
 a setting of the numerics (torch's reductions split their sums by thread), recorded in summary.json; at its
 default, 1, no dynamic thread adjustment (MKL_DYNAMIC, OMP_DYNAMIC) has anything to lower."""
 from __future__ import annotations
@@ -12,7 +12,6 @@ import time
 from conftest import load_run
 
 import aotorch.linalg as linalg
-from aotorch.rng import NormalStream
 from aotorch.run import run_experiment, set_threads
 
 # 9 domains of 128 members: batch m^3 above the law's threshold, so the eigendecompositions go to the workers
@@ -32,9 +31,9 @@ def test_worker_counts_and_delays_change_no_bit(tmp_path, monkeypatch):
         got = _run(tmp_path, f"w{workers}", "sim.threads=1", f"sim.workers={workers}")
         assert got["workers"] == workers
         assert {k: got[k] for k in KEYS} == {k: ref[k] for k in KEYS}
-    # random delays in every worker: other threads take the matrices, the normals arrive late
-    pause, lock, solvers, served = random.Random(1), threading.Lock(), set(), []
-    solve, draw = linalg._eigh_into, NormalStream._draw
+    # random delays in every worker: other threads take the matrices
+    pause, lock, solvers = random.Random(1), threading.Lock(), set()
+    solve = linalg._eigh_into
 
     def sleep() -> None:
         with lock:
@@ -46,17 +45,10 @@ def test_worker_counts_and_delays_change_no_bit(tmp_path, monkeypatch):
         solvers.add(threading.get_ident())
         solve(a, d, V)
 
-    def slow_draw(self, shape, dtype):
-        sleep()
-        served.append(threading.current_thread().name)
-        return draw(self, shape, dtype)
-
     monkeypatch.setattr(linalg, "_eigh_into", slow_solve)
-    monkeypatch.setattr(NormalStream, "_draw", slow_draw)
     got = _run(tmp_path, "delays", "sim.threads=1", "sim.workers=2")
     assert {k: got[k] for k in KEYS} == {k: ref[k] for k in KEYS}
     assert len(solvers) == 2                                           # both workers solved matrices
-    assert any(name.startswith("aotorch-normals") for name in served)  # normals were drawn ahead
 
 
 def test_intra_op_threads_agree_to_rounding(tmp_path):

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import torch
 
 from ..linalg import SOLVERS, apply_transform, ensemble_gram, get_workers, square_root
-from ..rng import NormalStream
 from ..schema import bounded, described, one_of
 from .base import Controller, DivergenceError, KalmanTypeConfig, PseudoOpenLoop
 
@@ -91,8 +90,8 @@ class ETKF(Controller):
         self.m = cfg.members
         dev = plant.device
         self.set_noise_variance(plant.noise_variance)
-        # every draw of the law (first ensemble, driving noise) comes from this one stream, in order
-        self.normals = NormalStream(torch.Generator(device=dev))
+        # every draw of the law (first ensemble, driving noise) comes from this one generator, in order
+        self.generator = torch.Generator(device=dev)
         self.seed = seed
         self.pol = PseudoOpenLoop(plant)
         self.reset()
@@ -107,8 +106,8 @@ class ETKF(Controller):
         configured model and noise."""
         self.model.reset()
         self.set_noise_variance(self.plant.noise_variance)
-        self.normals.manual_seed(self.seed + 7_919)
-        prev = self.model.sigma.sample(self.m, self.normals, math.sqrt(self.model.scale))
+        self.generator.manual_seed(self.seed + 7_919)
+        prev = self.model.sigma.sample(self.m, self.generator, math.sqrt(self.model.scale))
         self.forecast = self.forecast_from(prev, self.initial_offset())
         self.pol.reset()
         self.spread0 = float(self.forecast.X[: self.n_act].std(dim=1).mean())
@@ -122,7 +121,7 @@ class ETKF(Controller):
     def forecast_from(self, phi: torch.Tensor, offset: torch.Tensor | None = None) -> Forecast:
         """x_{k+1|k} = [a phi_k + V_k; phi_k] for the analysed phi_k [n_act, m], V_k ~ N(0, Q)."""
         with self.stage("draw"):
-            V = self.model.sample_driving(self.m, self.normals)
+            V = self.model.sample_driving(self.m, self.generator)
         with self.stage("forecast"):
             a, n = self.model.a, phi.shape[0]
             X = phi.new_empty((2 * n, phi.shape[1]))            # [a phi + V; phi] without temporaries
@@ -156,10 +155,6 @@ class ETKF(Controller):
             A, Cd = ensemble_gram(HXf, y, r_inv, prior)
         with self.stage("sqrt"):
             workers = self.eigh_workers(A.shape[:-2].numel())
-            if workers is not None and self.cfg.solver == "eigh":
-                # the frame's driving-noise normals (serial generator) run beside the single-threaded eigh
-                # workers instead of after them; the same numbers (aotorch.rng.NormalStream)
-                self.model.prefetch_driving(self.m, self.normals)
             w, W = square_root(A, Cd, prior, solver=self.cfg.solver, workers=workers)
         with self.stage("transform"):
             return apply_transform(Xf, w, W)
