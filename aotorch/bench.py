@@ -265,8 +265,7 @@ def main(argv=None) -> int:
             torch.set_num_threads(args.threads)
         set_workers(args.workers or default_threads())
         configs = len(telescopes) * sum(len(partitions) if law == "letkf" else 1 for law in laws)
-        print(f"aotorch.bench: building and timing {configs} configurations "
-              f"(40 m: about 20 s each with loops, once its offline results are cached)", file=sys.stderr, flush=True)
+        print(f"aotorch.bench: building and timing {configs} configurations", file=sys.stderr, flush=True)
         rows = []
         for t in telescopes:
             for law in laws:

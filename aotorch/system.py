@@ -109,7 +109,8 @@ class Plant:
             compute = lambda: self.dm.minimum_variance_fit(self.L0)      # noqa: E731
             if flop > 1e10:
                 compute = announced(f"computing the minimum-variance DM fit of {g.n_actuators} actuators ({flop:.1e}"
-                                    f" flop, about {flop / 3e9:.0f} s on 2 cores; cached)", compute)
+                                    f" flop, a float64 result of {8 * g.n_actuators ** 2 / 1e9:.2g} GB; cached)",
+                                    compute)
         fit, _ = self.cache.get(prefix, key, compute)
         return fit.to(self.device, self.dtype)
 

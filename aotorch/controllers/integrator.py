@@ -37,7 +37,7 @@ def regularised_reconstructor(m_int: torch.Tensor, alpha: float) -> torch.Tensor
 
 def reconstructor(plant, alpha: float) -> torch.Tensor:
     """:func:`regularised_reconstructor` of the plant's M_int [n_act, p], in the plant's dtype: an offline result
-    (40 m: 2.7e12 flop, minutes on 2 cores), cached under a fingerprint of the geometry, the DM coupling, the WFS
+    (40 m: 2.7e12 flop), cached under a fingerprint of the geometry, the DM coupling, the WFS
     model, alpha and the dtype it is computed in."""
     key = fingerprint("rec", 1, plant.geometry, plant.dm.coupling, plant.wfs.model, alpha, str(plant.dtype))
     compute = lambda: regularised_reconstructor(plant.interaction_matrix, alpha).cpu()     # noqa: E731

@@ -112,8 +112,8 @@ class KalmanFilter(Controller):
         n = self.n_act
         if n > 1000:                       # ~13 doubling steps of ~12 n^3 flop
             flop = 13 * 12 * n ** 3
-            compute = announced(f"solving the Riccati equation of {n} actuators (doubling, about {flop:.1e} flop: "
-                                f"~{flop / 3e10 / 60:.0f} min on 2 cores; cached)", compute)
+            compute = announced(f"solving the Riccati equation of {n} actuators (doubling, about {flop:.1e} flop, "
+                                f"a {n} x {n} float64 P of {8 * n * n / 1e9:.2g} GB; cached)", compute)
         blob, hit = self.plant.cache.get("kf", self.cache_key(), compute)
         return blob["P"], blob["riccati_s"], blob["iterations"], hit
 
