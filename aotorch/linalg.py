@@ -136,28 +136,26 @@ def _eigh_into(a: torch.Tensor, d: torch.Tensor, V: torch.Tensor) -> None:
 
 def inverse_sqrt(
     A: torch.Tensor,
-    warm_start: torch.Tensor | None = None,
     tol: float | None = None,
     max_iter: int = NEWTON_SCHULZ_MAX_ITER,
     lower: float | torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """An inverse square root S of SPD matrices (S^T A S = I) by GEMMs only.
+    """The inverse square root S = A^-1/2 of SPD matrices (symmetric, S^T A S = I) by GEMMs only.
 
-    With X0 the warm start (the identity without one), the scaled coupled Newton-Schulz
-    iteration (Higham 1997) runs on the whitened, normalised matrix M:
+    The scaled coupled Newton-Schulz iteration (Higham 1997) runs on the normalised matrix M:
 
-        M   = X0^T A X0 / c,      c = min(||X0^T A X0||_F, ||X0^T A X0||_inf) >= lambda_max
+        M   = A / c,              c = min(||A||_F, ||A||_inf) >= lambda_max
         Y_0 = M,  Z_0 = I,        T_j = (3 I - alpha_j Z_j Y_j) / 2,
         Y_{j+1} = sqrt(alpha_j) Y_j T_j,    Z_{j+1} = sqrt(alpha_j) T_j Z_j
-        S   = X0 Z / sqrt(c)                            (Z_j -> M^-1/2, Y_j -> M^1/2)
+        S   = Z / sqrt(c)                               (Z_j -> M^-1/2, Y_j -> M^1/2)
 
     Three GEMMs per iteration (two in the first, Z_0 = I) and two passes over [m, m] (the residual and T_j);
     converged entries cost two more (frozen by ``where``) while others still iterate.  Y_j = M Z_j throughout,
     and the eigenvalues t of Z_j Y_j stay
     in (0, 1]: each step maps t to g(alpha_j t), g(t) = t (3 - t)^2 / 4, which is positive and
-    at most 1 for 0 < t < 3.  So for every SPD A, nonsingular X0 and alpha_j in [1, 3) the
-    iteration converges, quadratically at the end.  alpha_j only sets the speed: with a lower
-    bound ``lower`` <= lambda_min(X0^T A X0), the spectrum of Z_j Y_j lies in [l_j, 1],
+    at most 1 for 0 < t < 3.  So for every SPD A and alpha_j in [1, 3) the iteration
+    converges, quadratically at the end.  alpha_j only sets the speed: with a lower
+    bound ``lower`` <= lambda_min(A), the spectrum of Z_j Y_j lies in [l_j, 1],
     l_0 = lower / c (taken as at least the dtype's eps: a bound of 0 would give alpha = 3), and
 
         alpha_j = 3 / (1 + sqrt(l_j) + l_j),    l_{j+1} = g(alpha_j l_j)
@@ -171,22 +169,17 @@ def inverse_sqrt(
     (r_j = ||I - S_j^T A S_j||_F in exact arithmetic, and it costs no extra product) and is
     frozen there, so its result does not depend on the rest of the batch.
 
-    Without a warm start S = A^-1/2 is the symmetric root.  A warm start that does not commute
-    with A (e.g. the root of a previous, different A) gives S = X0 (X0^T A X0)^-1/2: a valid
-    square root, S S^T = A^-1, but not the symmetric one.
-
-    Why the coupled form: the uncoupled X_{j+1} = X_j (3 I - A X_j^2) / 2 started from a
-    matrix that does not commute with A multiplies the error's component on the eigenvector
-    pair (i, j) of A by (1 - sqrt(d_i / d_j)) / 2, so it diverges once kappa(A) > 9.
+    Why the coupled form: the uncoupled X_{j+1} = X_j (3 I - A X_j^2) / 2 multiplies an error
+    component on the eigenvector pair (i, j) of A (rounding breaks the commutation) by
+    (1 - sqrt(d_i / d_j)) / 2, so it diverges once kappa(A) > 9.
 
     Parameters
     ----------
     A : [..., m, m] symmetric positive definite.
-    warm_start : [..., m, m] nonsingular X0, batch dims broadcasting with A's; None = identity.
     tol : residual tolerance; None = 100 sqrt(m) eps (dtype's eps).
     max_iter : most iterations, >= 0.
-    lower : lower bound of the eigenvalues of X0^T A X0 (of A without a warm start), a float
-        or a tensor broadcastable to the batch dims; None = no scaling.
+    lower : lower bound of the eigenvalues of A, a float or a tensor broadcastable to the batch
+        dims; None = no scaling.
 
     Returns
     -------
@@ -199,8 +192,7 @@ def inverse_sqrt(
     m = A.shape[-1]
     if tol is None:
         tol = 100 * math.sqrt(m) * torch.finfo(A.dtype).eps
-    M = A if warm_start is None else warm_start.mT @ A @ warm_start
-    M = 0.5 * (M + M.mT)
+    M = 0.5 * (A + A.mT)
     c = torch.minimum(torch.linalg.matrix_norm(M), torch.linalg.matrix_norm(M, ord=math.inf))[..., None, None]
     eye = torch.eye(m, dtype=A.dtype, device=A.device)
     Y, Z = M / c, None                                  # Z = None: the identity (Z_0), never multiplied
@@ -241,8 +233,7 @@ def inverse_sqrt(
     if Z is None:
         Z = eye.expand_as(M)
     iterations = torch.where(converged, iterations, max_iter)
-    S = Z / c.sqrt()
-    return (S if warm_start is None else warm_start @ S), iterations, converged
+    return Z / c.sqrt(), iterations, converged
 
 
 def _check_workers(workers) -> None:
@@ -250,18 +241,13 @@ def _check_workers(workers) -> None:
         raise ValueError(f"workers must be None or an int >= 1, got {workers!r}")
 
 
-def _check_solver_options(solver, warm_start, m, dtype, tol, max_iter, workers) -> None:
+def _check_solver_options(solver, tol, max_iter, workers) -> None:
     """The solver name, workers, and the Newton-Schulz options where that solver uses them."""
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     _check_workers(workers)
     if solver != "newton_schulz":
         return
-    if warm_start is not None:
-        if warm_start.ndim < 2 or warm_start.shape[-2:] != (m, m):
-            raise ValueError(f"warm_start must be [..., m, m] with m={m}, got shape {tuple(warm_start.shape)}")
-        if warm_start.dtype != dtype:
-            raise ValueError(f"warm_start dtype {warm_start.dtype} does not match HXf dtype {dtype}")
     if tol is not None and not tol > 0:
         raise ValueError(f"tol must be > 0 or None, got {tol!r}")
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
@@ -276,7 +262,6 @@ def etkf_weights(
     validate: bool = True,
     *,
     solver: str = "eigh",
-    warm_start: torch.Tensor | None = None,
     tol: float | None = None,
     max_iter: int = NEWTON_SCHULZ_MAX_ITER,
     workers: int | None = None,
@@ -318,16 +303,9 @@ def etkf_weights(
 
         W = sqrt(k) S,    w = S S^T C (y - ym).
 
-    Without a warm start S = A^-1/2 and W is the symmetric root (the eigh result, to the
-    tolerance); the iteration is scaled by the known lambda_min(A) = k / rho.  With
-    ``warm_start`` = W_prev (the W this function returned for the previous frame, any solver)
-    the iteration starts from X0 = P W_prev P / sqrt(k) + sqrt(rho / k) 1 1^T / m,
-    P = I - 1 1^T / m: X0 and X0^T map 1 to sqrt(rho / k) 1 like A^-1/2, hence
-    S = X0 (X0^T A X0)^-1/2 does too and W 1 = sqrt(rho) 1 whatever the warm start holds.  That
-    S is a valid root but not the symmetric one: its orthogonal factor follows the warm start.
-    Entries that do not converge within ``max_iter`` (e.g. a singular or non-finite warm
-    start) are recomputed by eigh (symmetric root); one host sync decides which.  No state is
-    kept between calls: the caller passes the returned W back as the next ``warm_start``.
+    S = A^-1/2, so W is the symmetric root (the eigh result, to the tolerance); the iteration is
+    scaled by the known lambda_min(A) = k / rho.  Entries that do not converge within
+    ``max_iter`` are recomputed by eigh (symmetric root); one host sync decides which.
 
     Parameters
     ----------
@@ -340,8 +318,6 @@ def etkf_weights(
     validate : check the values of r_inv and inflation (two host syncs on a GPU); a control loop that
         checked them once passes False.
     solver : one of :data:`SOLVERS`: "eigh", "cholesky" or "newton_schulz".
-    warm_start : [..., m, m] previous W, batch dims broadcasting with the others; None = cold
-        start.  Used by "newton_schulz" only (a hint: the other solvers ignore it).
     tol, max_iter : residual tolerance (None = 100 sqrt(m) eps) and iteration cap of
         "newton_schulz", see :func:`inverse_sqrt`; ignored by the other solvers.
     workers : split every eigh of this call (solver "eigh", the Newton-Schulz fallback) over
@@ -374,7 +350,7 @@ def etkf_weights(
             raise ValueError(f"{name} must be [..., p] with p={p}, got shape {tuple(t.shape)}")
         if t.dtype != HXf.dtype:
             raise ValueError(f"{name} dtype {t.dtype} does not match HXf dtype {HXf.dtype}")
-    _check_solver_options(solver, warm_start, m, HXf.dtype, tol, max_iter, workers)
+    _check_solver_options(solver, tol, max_iter, workers)
     if isinstance(inflation, (int, float)):
         # a Python number stays on the host: no per-call host-to-device copy (a sync on a GPU)
         rho = torch.tensor(float(inflation), dtype=torch.float64)
@@ -389,7 +365,6 @@ def etkf_weights(
             ("r_inv", r_inv.shape[:-1]),
             ("inflation", rho.shape),
         ]
-        + ([("warm_start", warm_start.shape[:-2])] if warm_start is not None and solver == "newton_schulz" else [])
     )
     # Negated comparisons so that NaN is rejected as well.
     if validate and not bool((rho >= 1).all()):
@@ -398,8 +373,8 @@ def etkf_weights(
         raise ValueError("r_inv must be non-negative (0 marks an ignored row)")
 
     A, Cd = ensemble_gram(HXf, y, r_inv, prior if prior is not None else (m - 1) / rho)
-    return square_root(A, Cd, prior if prior is not None else (m - 1) / rho, solver=solver, warm_start=warm_start,
-                       tol=tol, max_iter=max_iter, workers=workers)
+    return square_root(A, Cd, prior if prior is not None else (m - 1) / rho, solver=solver, tol=tol,
+                       max_iter=max_iter, workers=workers)
 
 
 def ensemble_gram(HXf: torch.Tensor, y: torch.Tensor, r_inv: torch.Tensor,
@@ -427,8 +402,7 @@ def ensemble_gram(HXf: torch.Tensor, y: torch.Tensor, r_inv: torch.Tensor,
 
 
 def square_root(A: torch.Tensor, Cd: torch.Tensor, prior: float | torch.Tensor, *, solver: str = "eigh",
-                warm_start: torch.Tensor | None = None, tol: float | None = None,
-                max_iter: int = NEWTON_SCHULZ_MAX_ITER,
+                tol: float | None = None, max_iter: int = NEWTON_SCHULZ_MAX_ITER,
                 workers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(w [..., m], W [..., m, m]) of :func:`etkf_weights` from its Gram stage (A, Cd) and prior = (m - 1) / rho,
     by ``solver`` (no checks)."""
@@ -438,7 +412,7 @@ def square_root(A: torch.Tensor, Cd: torch.Tensor, prior: float | torch.Tensor, 
     elif solver == "cholesky":
         w, W = _cholesky_weights(A, Cd, k)
     else:
-        w, W = _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers)
+        w, W = _newton_schulz_weights(A, Cd, k, prior, tol, max_iter, workers)
     return w[..., 0], W
 
 
@@ -478,30 +452,18 @@ def _cholesky_weights(A, Cd, k):
     return w, math.sqrt(k) * W.reshape(A.shape)
 
 
-def newton_schulz_root(A: torch.Tensor, prior: float | torch.Tensor, warm_start: torch.Tensor | None = None,
-                       tol: float | None = None, max_iter: int = NEWTON_SCHULZ_MAX_ITER
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """S [..., m, m] with S^T A S = I for the ensemble transform's A = (m - 1) / rho I + Y'^T R^-1 Y', by
-    :func:`inverse_sqrt` started as the ``newton_schulz`` solver starts it; (S, iterations, converged) as there.
-
-    Cold (``warm_start`` None): the known lambda_min(A) = prior = (m - 1) / rho (a float or a batch-shaped
-    tensor; on the eigenvector 1, since Y'^T R^-1 Y' >= 0 and Y' 1 = 0) sets the step scaling.  Warm, from a
-    previous W [..., m, m]: X = W / sqrt(m - 1), X0 = P X P + prior^-1/2 1 1^T / m (P the centring projector),
-    so that 1 is an eigenvector of X0 and X0^T with A^-1/2's eigenvalue, S 1 = X0 1 and the mean stays
-    preserved whatever the warm start holds.
-    """
-    if warm_start is None:
-        return inverse_sqrt(A, None, tol, max_iter, lower=prior)
-    m = A.shape[-1]
-    X = warm_start / math.sqrt(m - 1)
-    X0 = X - X.mean(dim=-2, keepdim=True) - X.mean(dim=-1, keepdim=True) + X.mean(dim=(-2, -1), keepdim=True)
-    root = 1 / math.sqrt(prior) if isinstance(prior, float) else prior.rsqrt()[..., None, None]
-    return inverse_sqrt(A, X0 + root / m, tol, max_iter)
+def newton_schulz_root(A: torch.Tensor, prior: float | torch.Tensor, tol: float | None = None,
+                       max_iter: int = NEWTON_SCHULZ_MAX_ITER) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """S = A^-1/2 [..., m, m] for the ensemble transform's A = (m - 1) / rho I + Y'^T R^-1 Y', by
+    :func:`inverse_sqrt` as the ``newton_schulz`` solver runs it; (S, iterations, converged) as there: the known
+    lambda_min(A) = prior = (m - 1) / rho (a float or a batch-shaped tensor; on the eigenvector 1, since
+    Y'^T R^-1 Y' >= 0 and Y' 1 = 0) sets the step scaling."""
+    return inverse_sqrt(A, tol, max_iter, lower=prior)
 
 
-def _newton_schulz_weights(A, Cd, k, prior, warm_start, tol, max_iter, workers):
+def _newton_schulz_weights(A, Cd, k, prior, tol, max_iter, workers):
     """W = sqrt(k) S, w = S S^T Cd with S^T A S = I from :func:`newton_schulz_root`; eigh where it fails."""
-    S, _, converged = newton_schulz_root(A, prior, warm_start, tol, max_iter)
+    S, _, converged = newton_schulz_root(A, prior, tol, max_iter)
     failed = ~converged
     if bool(failed.any()):
         idx = failed.nonzero(as_tuple=True)
@@ -521,12 +483,10 @@ def etkf_analysis(
     validate: bool = True,
     *,
     solver: str = "eigh",
-    warm_start: torch.Tensor | None = None,
     tol: float | None = None,
     max_iter: int = NEWTON_SCHULZ_MAX_ITER,
     workers: int | None = None,
-    return_transform: bool = False,
-) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+) -> torch.Tensor:
     """ETKF analysis ensemble (Hunt et al. 2007, eq. 25).
 
         Xa = xm + X' (w 1^T + W)
@@ -545,13 +505,11 @@ def etkf_analysis(
     y : [..., p] observations.
     r_inv : [..., p] diagonal of R^-1, >= 0 (0 ignores the row).
     inflation : rho >= 1, float or tensor broadcastable to the batch dims.
-    validate, solver, warm_start, tol, max_iter, workers : see :func:`etkf_weights`.
-    return_transform : also return W, the ``warm_start`` of the next frame's call.
+    validate, solver, tol, max_iter, workers : see :func:`etkf_weights`.
 
     Returns
     -------
     Xa : [..., n, m] analysis ensemble (batch dims broadcast over the inputs).
-    W : [..., m, m] the perturbation transform, only with ``return_transform``.
     """
     if Xf.ndim < 2:
         raise ValueError(f"Xf must be [..., n, m], got shape {tuple(Xf.shape)}")
@@ -562,15 +520,14 @@ def etkf_analysis(
         )
     if Xf.dtype != HXf.dtype:
         raise ValueError(f"Xf dtype {Xf.dtype} does not match HXf dtype {HXf.dtype}")
-    w, W = etkf_weights(HXf, y, r_inv, inflation, validate, solver=solver, warm_start=warm_start,
-                        tol=tol, max_iter=max_iter, workers=workers)
+    w, W = etkf_weights(HXf, y, r_inv, inflation, validate, solver=solver, tol=tol, max_iter=max_iter,
+                        workers=workers)
     _batch_shape([("HXf, y, r_inv, inflation", W.shape[:-2]), ("Xf", Xf.shape[:-2])])
-    Xa = apply_transform(Xf, w, W)
-    return (Xa, W) if return_transform else Xa
+    return apply_transform(Xf, w, W)
 
 
 def analysis_flops(
-    B: int, n: int, p: int, m: int, solver: str = "eigh", iterations: int = 0, warm_start: bool = False
+    B: int, n: int, p: int, m: int, solver: str = "eigh", iterations: int = 0
 ) -> float:
     """Cost model (flop) of B ETKF analyses of n state rows, p observations and m members.
 
@@ -580,8 +537,7 @@ def analysis_flops(
         eigh            eigh with vectors ~9 m^3, W = (V diag) V^T 2 m^3, w = V (V^T Cd / d) 4 m^2
         cholesky        Cholesky m^3 / 3, L^-T (triangular solve, m right-hand sides) m^3, the rank-2 update
                         of L^-T 4 m^2 (left out), w by two triangular solves 2 m^2
-        newton_schulz   3 GEMMs per iteration, 2 in the first: (6 iterations - 2) m^3, w = S (S^T Cd) 4 m^2;
-                        a warm start adds X0^T A X0 4 m^3 and S = X0 Z 2 m^3
+        newton_schulz   3 GEMMs per iteration, 2 in the first: (6 iterations - 2) m^3, w = S (S^T Cd) 4 m^2
 
     ``iterations`` is the number of Newton-Schulz iterations the batch ran (the slowest entry:
     frozen entries still go through the batched GEMMs); entries that fall back to eigh add the
@@ -595,7 +551,7 @@ def analysis_flops(
     elif solver == "cholesky":
         own = m**3 / 3 + m**3 + 2 * m * m
     else:
-        own = (6 * iterations - 2 if iterations else 0) * m**3 + 4 * m * m + (6 * m**3 if warm_start else 0)
+        own = (6 * iterations - 2 if iterations else 0) * m**3 + 4 * m * m
     return float(B * (common + own))
 
 

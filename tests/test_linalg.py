@@ -12,6 +12,7 @@ from aotorch.linalg import (
     SOLVERS,
     RiccatiError,
     analysis_flops,
+    apply_transform,
     batched_eigh,
     etkf_analysis,
     etkf_weights,
@@ -213,9 +214,6 @@ def _good_inputs():
         ("workers", dict(workers=0)),
         ("max_iter", dict(solver="newton_schulz", max_iter=-1)),
         ("tol", dict(solver="newton_schulz", tol=0.0)),
-        ("warm_start", dict(solver="newton_schulz", warm_start=torch.eye(3, dtype=torch.float64))),
-        ("warm_start", dict(solver="newton_schulz", warm_start=torch.eye(4, dtype=torch.float32))),
-        ("warm_start", dict(solver="newton_schulz", warm_start=torch.eye(4, dtype=torch.float64).expand(3, 4, 4))),
     ],
 )
 def test_etkf_bad_inputs(name, change):
@@ -269,8 +267,8 @@ def test_inverse_sqrt_lower_bound_scaling():
 
 
 def test_newton_schulz_root_is_the_solvers_start():
-    # the root the bench counts iterations of is the solver's: W = sqrt(m - 1) S, cold (lambda_min = prior
-    # scaling) and warm, and S^T A S = I against the oracle A
+    # the root the bench counts iterations of is the solver's: W = sqrt(m - 1) S with the lambda_min = prior
+    # scaling, and S^T A S = I against the oracle A
     Xf, H, y, r_inv, _ = _spd_problem(23)
     HXf = H @ Xf
     A = torch.tensor(_precision(HXf, r_inv, 1.3))
@@ -282,90 +280,34 @@ def test_newton_schulz_root_is_the_solvers_start():
     torch.testing.assert_close(S.mT @ A @ S, eye, rtol=0, atol=1e-12)
     _, W = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz")
     torch.testing.assert_close(W, np.sqrt(7) * S, rtol=1e-10, atol=1e-12)   # A: the oracle vs the solver Gram
-    noise = torch.randn(HXf.shape, generator=torch.Generator().manual_seed(2), dtype=HXf.dtype)
-    _, W_prev = etkf_weights(HXf + 0.05 * noise, y, r_inv, inflation=1.3)
-    Sw, warm, converged = newton_schulz_root(A, prior, warm_start=W_prev)
-    assert converged.all() and (warm < cold).all()
-    assert (Sw - S).abs().max() > 1e-6            # another root than the cold start's
-    torch.testing.assert_close(Sw.mT @ A @ Sw, eye, rtol=0, atol=1e-12)
-    _, Ww = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz", warm_start=W_prev)
-    torch.testing.assert_close(Ww, np.sqrt(7) * Sw, rtol=1e-10, atol=1e-12)
 
 
-def test_inverse_sqrt_warm_start_from_perturbed_matrix():
-    Xf_prev, H, y, r_inv, _ = _spd_problem(21)
-    _, W_prev = etkf_weights(H @ Xf_prev, y, r_inv)
-    Xf = Xf_prev + 1e-4 * torch.randn(Xf_prev.shape, generator=torch.Generator().manual_seed(0), dtype=Xf_prev.dtype)
-    A = torch.tensor(_precision(H @ Xf, r_inv, 1.0))
-    _, cold, _ = inverse_sqrt(A)
-    S, warm, converged = inverse_sqrt(A, W_prev / np.sqrt(7))
-    assert converged.all() and (warm <= 3).all() and (cold >= 6).all()
-    torch.testing.assert_close(S.mT @ A @ S, torch.eye(8, dtype=torch.float64).expand_as(A), rtol=0, atol=1e-12)
-    # the analysis is exact with the warm-started (non-symmetric) root
-    Xa, W = etkf_analysis(Xf, H @ Xf, y, r_inv, solver="newton_schulz", warm_start=W_prev, return_transform=True)
-    assert (W - W.mT).abs().max() > 1e-8
-    _assert_exact(Xa, Xf, H, y, r_inv, 1.0)
-
-
-def test_newton_schulz_garbage_warm_start_falls_back_to_eigh():
+def test_newton_schulz_entries_that_do_not_converge_fall_back_to_eigh():
+    # a batch whose entries need different iteration counts, capped below what two of them need: those two are
+    # eigh's symmetric root, the others Newton-Schulz's (the same root to the tolerance); the analysis stays exact
     Xf, H, y, r_inv, _ = _spd_problem(22)
+    H = H * torch.tensor([1.0, 30.0, 1.0, 30.0], dtype=torch.float64)[:, None, None]     # kappa(A) much larger
     HXf = H @ Xf
     A = torch.tensor(_precision(HXf, r_inv, 1.3))
-    _, W_eigh = etkf_weights(HXf, y, r_inv, inflation=1.3)
-    _, W_prev = etkf_weights(HXf + 0.05 * torch.randn_like(HXf), y, r_inv, inflation=1.3)
-    warm = W_prev.clone()
-    warm[1] = 0.0                      # singular
-    warm[3, 2, 5] = float("nan")       # non-finite
-    _, _, converged = inverse_sqrt(A, warm / np.sqrt(7))
+    _, its, _ = newton_schulz_root(A, 7 / 1.3)
+    cap = int(its[[0, 2]].max())
+    assert (its[[1, 3]] > cap).all()
+    _, _, converged = newton_schulz_root(A, 7 / 1.3, max_iter=cap)
     assert converged.tolist() == [True, False, True, False]
-    Xa, W = etkf_analysis(Xf, HXf, y, r_inv, inflation=1.3, solver="newton_schulz", warm_start=warm,
-                          return_transform=True)
+    _, W_eigh = etkf_weights(HXf, y, r_inv, inflation=1.3)
+    w, W = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz", max_iter=cap)
     assert torch.isfinite(W).all()
-    # the fallback entries are eigh's symmetric root, the warm-started ones another (valid) root
-    torch.testing.assert_close(W[[1, 3]], W_eigh[[1, 3]], rtol=1e-12, atol=1e-12)
-    assert ((W[[0, 2]] - W_eigh[[0, 2]]).abs().amax(dim=(-2, -1)) > 1e-6).all()
+    torch.testing.assert_close(W, W_eigh, rtol=1e-9, atol=1e-10)
+    Xa = etkf_analysis(Xf, HXf, y, r_inv, inflation=1.3, solver="newton_schulz", max_iter=cap)
     _assert_exact(Xa, Xf, H, y, r_inv, 1.3)
 
 
-def test_newton_schulz_any_warm_start_preserves_the_mean():
-    # A warm start that does not map 1 to a multiple of 1 (members permuted, another ensemble):
-    # the projection of the warm start keeps W 1 = sqrt(rho) 1.
-    Xf, H, y, r_inv, _ = _spd_problem(23)
-    HXf = H @ Xf
-    warm = torch.eye(8, dtype=torch.float64) + 0.3 * torch.randn(4, 8, 8, generator=torch.Generator().manual_seed(1),
-                                                                 dtype=torch.float64)
-    w, W = etkf_weights(HXf, y, r_inv, inflation=1.3, solver="newton_schulz", warm_start=warm)
-    ones = torch.ones(4, 8, 1, dtype=torch.float64)
-    torch.testing.assert_close(W @ ones, np.sqrt(1.3) * ones, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose((W @ W.mT).numpy(), 7 * np.linalg.inv(_precision(HXf, r_inv, 1.3)),
-                               rtol=1e-11, atol=1e-12)
-
-
-def test_newton_schulz_warm_started_frames_stay_exact():
-    # A short filter: each frame's W warm-starts the next, against the exact Kalman update per frame.
-    rng = np.random.default_rng(24)
-    n, m, p = 6, 10, 8
-    H = torch.tensor(rng.standard_normal((p, n)), dtype=torch.float64)
-    X = torch.tensor(rng.standard_normal((3, n, m)), dtype=torch.float64)
-    r_inv = torch.full((3, p), 2.0, dtype=torch.float64)
-    W = None
-    for _ in range(4):
-        y = torch.tensor(rng.standard_normal((3, p)), dtype=torch.float64)
-        Xf = 0.9 * X + 0.3 * torch.tensor(rng.standard_normal((3, n, m)), dtype=torch.float64)
-        X, W = etkf_analysis(Xf, H @ Xf, y, r_inv, inflation=1.1, solver="newton_schulz", warm_start=W,
-                             return_transform=True)
-        mean, cov = _ensemble_moments(X)
-        mean_t, cov_t = _kalman_truth(Xf, H.expand(3, p, n), y, r_inv, 1.1)
-        assert _rel(mean, mean_t) < 1e-10 and _rel(cov, cov_t) < 1e-10
-
-
-def test_return_transform_is_the_weights_transform():
+def test_the_analysis_is_the_weights_transform():
     rng = np.random.default_rng(25)
     Xf, H, y, r_inv = _linear_problem(rng, (2,), 5, 6, 4, torch.float64)
     for solver in SOLVERS:
-        Xa, W = etkf_analysis(Xf, H @ Xf, y, r_inv, solver=solver, return_transform=True)
-        assert torch.equal(Xa, etkf_analysis(Xf, H @ Xf, y, r_inv, solver=solver))
-        assert torch.equal(W, etkf_weights(H @ Xf, y, r_inv, solver=solver)[1])
+        w, W = etkf_weights(H @ Xf, y, r_inv, solver=solver)
+        assert torch.equal(etkf_analysis(Xf, H @ Xf, y, r_inv, solver=solver), apply_transform(Xf, w, W))
 
 
 # ------------------------------------------------------------- threaded eigh
@@ -502,7 +444,6 @@ def test_analysis_flops():
     assert analysis_flops(B, n, p, m) == B * (common + 11 * m**3 + 4 * m * m)
     assert analysis_flops(B, n, p, m, "cholesky") == pytest.approx(B * (common + 4 / 3 * m**3 + 2 * m * m))
     cold = [analysis_flops(B, n, p, m, "newton_schulz", iterations=j) for j in (0, 1, 2, 3)]
-    assert analysis_flops(B, n, p, m, "newton_schulz", 2, warm_start=True) - cold[2] == B * 6 * m**3
     # the Newton-Schulz line against the [m, m] products inverse_sqrt really does, j iterations forced (tol 0)
     A = _spd(B, m, torch.Generator().manual_seed(0))
     for j in (0, 1, 2, 3):
