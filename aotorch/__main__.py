@@ -120,7 +120,7 @@ def main(cfg: DictConfig) -> float:
                hydra_cfg.mode)
     try:
         run = parse_config(cfg)
-        if run.sim.burn_in_defaulted and 0 < run.sim.steps <= BURN_IN:
+        if run.sim.burn_in_halved:
             print(f"aotorch: note: sim.burn_in = {run.sim.burn_in} (half the run: the default {BURN_IN} frames is not "
                   f"shorter than sim.steps = {run.sim.steps})")
         share = launcher_share(hydra_cfg.launcher)    # a parallel launcher's jobs share the cores
@@ -177,9 +177,9 @@ def cli() -> None:
     except AssertionError as err:    # OmegaConf's update of a field below a node the command line set to null
         if full_error or "Unexpected type for root" not in str(err):
             raise
-        keys = [a.lstrip("+~").partition("=")[0] for a in sys.argv[1:] if "=" in a]
-        nulled = {k for k, a in zip(keys, (a for a in sys.argv[1:] if "=" in a)) if a.endswith("=null")}
-        below = [k for k in keys if any(k.startswith(n + ".") for n in nulled)]
+        keys = [(a.lstrip("+~").partition("=")[0], a) for a in sys.argv[1:] if "=" in a]    # (key, override)
+        nulled = {k for k, a in keys if a.endswith("=null")}
+        below = [k for k, _ in keys if any(k.startswith(n + ".") for n in nulled)]
         key = below[0] if below else "a field"
         fail(f"{key}: its parent is set to null on the command line; drop the null or set the whole node "
              f"(e.g. atmosphere.change={{at_step:1000,r0:0.35}})")

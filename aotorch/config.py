@@ -218,9 +218,9 @@ class SimConfig:
                                              doc="refuse runs estimated above this (null: 80 % of the available)")
 
     def resolve(self) -> None:
-        """Give the null defaults that depend on other fields their values (``burn_in``; ``burn_in_defaulted``, not
-        a field, records it for the note the app prints)."""
-        self.burn_in_defaulted = self.burn_in is None
+        """Give the null defaults that depend on other fields their values (``burn_in``; ``burn_in_halved``, not a
+        field, records that a short run got half its length, for the note the app prints)."""
+        self.burn_in_halved = self.burn_in is None and 0 < self.steps <= BURN_IN
         if self.burn_in is None:
             self.burn_in = BURN_IN if self.steps > BURN_IN else self.steps // 2
 
