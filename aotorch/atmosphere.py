@@ -1,47 +1,28 @@
-"""Von Karman turbulence: theory, random phase screens and frozen-flow layers.
+"""Von Karman random phase screens and frozen-flow layers streamed in constant memory.
 
-Conventions (shared by the whole package):
-
-* phase in radians at the science wavelength (1.654 um); ``r0`` (m) is the
-  Fried parameter *at that wavelength*, so no chromatic scaling happens here;
-* a square pupil grid of ``n_pix`` x ``n_pix`` pixels of ``pixel_scale`` (m),
-  pixel centres at ``x_i = (i + 0.5 - n_pix / 2) * pixel_scale``;
-* arrays are indexed ``[row = y, col = x]``.
+The theory (PSD, covariance, structure function) and the conventions live in :mod:`aotorch.turbulence`; here
+the pupil grid is ``n_pix`` x ``n_pix`` pixels of ``pixel_scale`` (m), pixel centres at
+``x_i = (i + 0.5 - n_pix / 2) * pixel_scale``, arrays indexed ``[row = y, col = x]``.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from numbers import Real
+from typing import Mapping
 
 import numpy as np
-import scipy.integrate
-import scipy.special
 import torch
 from scipy.fft import next_fast_len
 
-from .arguments import integer, positive
+from .arguments import ArgumentError, integer, positive
+from .turbulence import LayerProfile, TurbulenceSchedule, von_karman_covariance, von_karman_psd
 
 __all__ = [
-    "von_karman_psd",
-    "von_karman_covariance",
-    "von_karman_structure_function",
-    "piston_removed_variance",
     "von_karman_screens",
     "FrozenFlowAtmosphere",
     "atmosphere_bytes",
 ]
-
-# (24/5 Gamma(6/5))^{5/6}: the factor linking r0 to the Kolmogorov constant;
-# 2 * this = 6.8839 is the coefficient of D(r) = 6.88 (r / r0)^{5/3}.
-_FRIED = (24.0 / 5.0 * math.gamma(6.0 / 5.0)) ** (5.0 / 6.0)
-# Phase PSD constant, ~0.022896.
-_PSD_CONST = _FRIED * math.gamma(11.0 / 6.0) ** 2 / (2.0 * math.pi ** (11.0 / 3.0))
-# Covariance constant, ~0.08583: Gamma(11/6) / (2^{5/6} pi^{8/3}) * _FRIED.
-_COV_CONST = math.gamma(11.0 / 6.0) / (2.0 ** (5.0 / 6.0) * math.pi ** (8.0 / 3.0)) * _FRIED
-# lim_{x -> 0} x^{5/6} K_{5/6}(x) = 2^{-1/6} Gamma(5/6).
-_XK_AT_ZERO = 2.0 ** (-1.0 / 6.0) * math.gamma(5.0 / 6.0)
 
 # Levels of Lane et al. subharmonics added below the FFT grid's fundamental.
 _SUBHARMONIC_LEVELS = 3
@@ -54,129 +35,6 @@ _NOISE_BLOCK = 32
 # Screen elements per FFT batch; bounds the peak memory of the generator
 # (2^22 complex128 elements = 64 MiB per temporary).
 _BATCH_ELEMENTS = 2**22
-
-
-def von_karman_psd(f, r0: float, L0: float):
-    r"""Von Karman phase power spectral density (rad^2 m^2).
-
-    .. math::
-        W(f) = c \, r_0^{-5/3} (f^2 + L_0^{-2})^{-11/6},\qquad
-        c = \frac{(\tfrac{24}{5}\Gamma(\tfrac65))^{5/6}\,\Gamma(\tfrac{11}{6})^2}{2\pi^{11/3}}
-          \approx 0.02290
-
-    Parameters
-    ----------
-    f : spatial frequency modulus (cycles / m), tensor of any shape (plain
-        arithmetic, so numpy arrays and floats work too).
-    r0 : Fried parameter (m).
-    L0 : outer scale (m).
-
-    Returns
-    -------
-    W(f), same shape, dtype and device as ``f``.
-    """
-    return _PSD_CONST * r0 ** (-5.0 / 3.0) * (f * f + L0 ** -2.0) ** (-11.0 / 6.0)
-
-
-def von_karman_covariance(r, r0: float, L0: float):
-    r"""Von Karman phase covariance B(r) (rad^2) at separation r (m).
-
-    .. math::
-        B(r) = \Big(\frac{L_0}{r_0}\Big)^{5/3} c_B\, x^{5/6} K_{5/6}(x),\quad
-        x = \frac{2\pi r}{L_0},\quad
-        c_B = \frac{\Gamma(\tfrac{11}{6})}{2^{5/6}\pi^{8/3}}
-              \big(\tfrac{24}{5}\Gamma(\tfrac65)\big)^{5/6} \approx 0.08583
-
-    with the exact limit :math:`B(0) = (L_0/r_0)^{5/3} c_B 2^{-1/6}\Gamma(5/6)
-    \approx 0.0863 (L_0/r_0)^{5/3}`, equal to :math:`\int_0^\infty 2\pi f W(f) df`.
-    (:math:`c_B = 2^{1/6}\Gamma(11/6)/(2\pi^{8/3})(\ldots)^{5/6}`: the factor
-    1/2 is what makes B(0) match the PSD integral.)
-
-    Evaluated with ``scipy.special.kv`` in float64 on the CPU.
-
-    Parameters
-    ----------
-    r : separations (m), any shape; |r| is used (B is even).
-        A torch tensor gives a torch tensor of the same dtype and device;
-        a numpy array gives a numpy float64 array, a float a np.float64.
-    r0 : Fried parameter (m).
-    L0 : outer scale (m).
-
-    Returns
-    -------
-    B(r), same shape as ``r``.
-    """
-    is_torch = isinstance(r, torch.Tensor)
-    r_np = r.detach().cpu().to(torch.float64).numpy() if is_torch else np.asarray(r, dtype=np.float64)
-    x = 2.0 * math.pi * np.abs(r_np) / L0
-    # kv(5/6, 0) is inf; substitute a harmless argument and patch in the limit.
-    safe_x = np.where(x > 0.0, x, 1.0)
-    xk = np.where(x > 0.0, safe_x ** (5.0 / 6.0) * scipy.special.kv(5.0 / 6.0, safe_x), _XK_AT_ZERO)
-    b = (L0 / r0) ** (5.0 / 3.0) * _COV_CONST * xk
-    if is_torch:
-        return torch.as_tensor(b).to(device=r.device, dtype=r.dtype)
-    return b
-
-
-def von_karman_structure_function(r, r0: float, L0: float):
-    r"""Von Karman phase structure function D(r) = 2 (B(0) - B(r)) (rad^2).
-
-    For r << L0, :math:`D(r) \approx 6.88 (r/r_0)^{5/3} [1 - 1.485 (r/L_0)^{1/3}]`.
-    Computed as a difference of covariances, so about
-    :math:`\log_{10}(B(0)/D(r))` significant digits are lost at tiny r
-    (3 of 16 at r = 1 cm, r0 = 0.525 m, L0 = 25 m).
-
-    Parameters
-    ----------
-    r : separations (m), any shape; same type rules as
-        :func:`von_karman_covariance`.
-    r0 : Fried parameter (m).
-    L0 : outer scale (m).
-
-    Returns
-    -------
-    D(r), same shape and type as ``r``.
-    """
-    b0 = (L0 / r0) ** (5.0 / 3.0) * _COV_CONST * _XK_AT_ZERO
-    return 2.0 * (b0 - von_karman_covariance(r, r0, L0))
-
-
-def piston_removed_variance(D: float, r0: float, L0: float) -> float:
-    r"""Expected piston-removed phase variance (rad^2) over a circular pupil.
-
-    .. math::
-        \sigma^2 = \int_0^\infty 2\pi f\, W(f)
-            \Big[1 - \Big(\frac{2 J_1(\pi D f)}{\pi D f}\Big)^2\Big] df
-          = B(0) - \int_0^\infty 2\pi f\, W(f)
-            \Big(\frac{2 J_1(\pi D f)}{\pi D f}\Big)^2 df
-
-    The second form is used: B(0) is exact and the piston integrand decays
-    as f^{-17/3} (instead of f^{-8/3}), so ``scipy.integrate.quad`` over
-    segments of width 1/D up to f = 400/D leaves a neglected tail below
-    1e-12 relative.  About 21.80 rad^2 for D = 8 m, r0 = 0.525 m, L0 = 25 m.
-
-    Parameters
-    ----------
-    D : pupil diameter (m).
-    r0 : Fried parameter (m).
-    L0 : outer scale (m).
-    """
-    D = positive("D", D)
-    r0 = positive("r0", r0)
-    L0 = positive("L0", L0)
-
-    def piston(f: float) -> float:
-        u = math.pi * D * f
-        airy = 1.0 if u == 0.0 else 2.0 * scipy.special.j1(u) / u
-        return 2.0 * math.pi * f * von_karman_psd(f, r0, L0) * airy * airy
-
-    total = 0.0
-    for k in range(400):
-        a, b = k / D, (k + 1) / D
-        # The PSD knee at 1/L0 would otherwise sit unresolved inside a segment.
-        knee = [1.0 / L0] if a < 1.0 / L0 < b else None
-        total += scipy.integrate.quad(piston, a, b, points=knee, epsabs=0.0, epsrel=1e-12, limit=200)[0]
-    return float(von_karman_covariance(0.0, r0, L0)) - total
 
 
 def fft_size(n: int) -> int:
@@ -308,7 +166,7 @@ def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: 
     r0 = positive("r0", r0)
     L0 = positive("L0", L0)
     if positive("oversample", oversample) < 1:
-        raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+        raise ArgumentError("oversample", f"must be >= 1, got {oversample!r}")
     size = fft_size(math.ceil(oversample * n))
     generator = torch.Generator().manual_seed(seed)
     screens = _von_karman_rect_screens(count, size, size, pixel_scale, r0, L0, generator)
@@ -318,7 +176,7 @@ def von_karman_screens(n: int, pixel_scale: float, r0: float, L0: float, count: 
 def _layer_size(n_pix: int, oversample) -> int:
     """Side M of a stored layer: oversample * n_pix, and room for the window plus its bilinear neighbour."""
     if positive("oversample", oversample) < 1:
-        raise ValueError(f"oversample must be >= 1, got {oversample!r}")
+        raise ArgumentError("oversample", f"must be >= 1, got {oversample!r}")
     return max(math.ceil(oversample * n_pix), n_pix + 2)
 
 
@@ -395,14 +253,6 @@ def _stencil_flat_indices(stencil: np.ndarray, size: int) -> dict:
     return {(axis, toward): (i * 2 * size + j)
             for toward, depth in back.items()
             for axis, (i, j) in ((0, (depth, v)), (1, (v, depth)))}
-
-
-def ramp_progress(k: int, at_step: int, ramp_steps: int) -> float:
-    """Progress a(k) in [0, 1] of a scheduled change: [k >= at_step] for ramp_steps = 0, else
-    clip((k - at_step) / ramp_steps, 0, 1); a quantity q moves as q_0 + a(k) (q_1 - q_0)."""
-    if ramp_steps == 0:
-        return float(k >= at_step)
-    return min(max((k - at_step) / ramp_steps, 0.0), 1.0)
 
 
 def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float32,
@@ -574,19 +424,10 @@ class FrozenFlowAtmosphere:
     only (every device gives the same frames to rounding), never on how many
     frames are asked for.
 
-    Non-stationary schedule (``schedule=None`` for stationary turbulence):
-    a dict with keys
-
-    * ``at_step`` (int >= 0, required): first frame of the change;
-    * ``r0`` (float or None = unchanged): the new Fried parameter;
-    * ``wind_scale`` (float >= 0 or None = 1): multiplier on all speeds;
-    * ``ramp_steps`` (int >= 0, default 0): 0 is a step change at ``at_step``;
-      otherwise r0 and the wind scale move linearly from their initial to
-      their new values between frames ``at_step`` and ``at_step + ramp_steps``.
-
-    i.e. with :math:`a = \mathrm{clip}((k - k_0)/n_r, 0, 1)` (a = [k >= k_0]
-    for n_r = 0): :math:`r_0(k) = r_0 + a (r_0' - r_0)`,
-    :math:`s(k) = 1 + a (s' - 1)`.
+    Non-stationary turbulence: ``schedule`` (:class:`aotorch.turbulence.TurbulenceSchedule`, or a mapping
+    with keys at_step, r0, wind_scale, ramp_steps for
+    :meth:`~aotorch.turbulence.TurbulenceSchedule.from_mapping`; None: stationary) gives r0(k) and the wind
+    scale s(k) of each frame.
 
     .. note::
         * Extrusion is a Markov approximation: a new line sees the screen
@@ -626,21 +467,18 @@ class FrozenFlowAtmosphere:
     pixel_scale : pixel size (m).
     r0 : initial Fried parameter (m) at 1.654 um.
     L0 : outer scale (m).
-    speeds : wind speed per layer (m/s, >= 0).
-    directions_deg : wind direction per layer (degrees).
-    fractions : Cn2 fraction per layer (>= 0, summing to 1 within 1e-6).
+    speeds, directions_deg, fractions : the layers (:class:`aotorch.turbulence.LayerProfile`: m/s >= 0,
+        degrees, Cn2 fractions >= 0 summing to 1), kept as ``layers``.
     dt : frame period (s).
     seed : random seed of the layers.
     device, dtype : of the layers and of the frames (real floating dtype).
-    schedule : None or the dict described above.
+    schedule : None, a TurbulenceSchedule (its initial r0 must be ``r0``) or a mapping, see above.
     oversample : stored layer side / n_pix (>= 1).
     """
 
-    _SCHEDULE_KEYS = ("at_step", "r0", "wind_scale", "ramp_steps")
-
     def __init__(self, n_pix: int, pixel_scale: float, r0: float, L0: float, speeds, directions_deg,
                  fractions, dt: float, seed: int, device="cpu", dtype: torch.dtype = torch.float64,
-                 schedule: dict | None = None, oversample: float = _OVERSAMPLE):
+                 schedule: TurbulenceSchedule | Mapping | None = None, oversample: float = _OVERSAMPLE):
         self.n_pix = integer("n_pix", n_pix, 1)
         self.pixel_scale = positive("pixel_scale", pixel_scale)
         self._r0 = positive("r0", r0)
@@ -649,33 +487,20 @@ class FrozenFlowAtmosphere:
         self.seed = integer("seed", seed, 0)
         self.size = _layer_size(self.n_pix, oversample)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype must be a real floating torch dtype, got {dtype!r}")
+            raise ArgumentError("dtype", f"must be a real floating torch dtype, got {dtype!r}")
         self.device = torch.device(device)
         self.dtype = dtype
 
-        self.speeds = tuple(float(v) for v in speeds)
-        self.directions_deg = tuple(float(d) for d in directions_deg)
-        self.fractions = tuple(float(c) for c in fractions)
-        n_layers = len(self.speeds)
-        if n_layers == 0:
-            raise ValueError("speeds must list at least one layer")
-        if len(self.directions_deg) != n_layers:
-            raise ValueError(f"directions_deg has {len(self.directions_deg)} entries, speeds has {n_layers}")
-        if len(self.fractions) != n_layers:
-            raise ValueError(f"fractions has {len(self.fractions)} entries, speeds has {n_layers}")
-        if any(not math.isfinite(v) or v < 0 for v in self.speeds):
-            raise ValueError(f"speeds must be finite and >= 0, got {self.speeds}")
-        if any(not math.isfinite(d) for d in self.directions_deg):
-            raise ValueError(f"directions_deg must be finite, got {self.directions_deg}")
-        if any(not math.isfinite(c) or c < 0 for c in self.fractions):
-            raise ValueError(f"fractions must be >= 0, got {self.fractions}")
-        if abs(sum(self.fractions) - 1.0) > 1e-6:
-            raise ValueError(f"fractions must sum to 1 within 1e-6, got sum {sum(self.fractions)!r}")
-        self.schedule = self._check_schedule(schedule)
+        self.layers = LayerProfile(speeds, directions_deg, fractions)
+        if not isinstance(schedule, TurbulenceSchedule):
+            schedule = TurbulenceSchedule.from_mapping(self._r0, 0.0, schedule)
+        if schedule.initial.r0 != self._r0:
+            raise ArgumentError("schedule", f"must start at r0 = {self._r0}, got {schedule.initial.r0}")
+        self.schedule = schedule
 
         self._velocity = [_pixel_velocity(v * self.dt / self.pixel_scale, d)
-                          for v, d in zip(self.speeds, self.directions_deg)]
-        self._weights = [math.sqrt(c) for c in self.fractions]
+                          for v, d in zip(self.layers.speeds, self.layers.directions)]
+        self._weights = [math.sqrt(c) for c in self.layers.fractions]
         stencil, a, b = _extrusion_operators(self.size, self.pixel_scale, self.L0)
         self._a = a.to(device=self.device, dtype=dtype)
         self._b = (b * self._r0 ** (-5.0 / 6.0)).to(device=self.device, dtype=dtype)
@@ -700,40 +525,6 @@ class FrozenFlowAtmosphere:
         self._path = 0.0
         self._k = 0
 
-    def _check_schedule(self, schedule):
-        if schedule is None:
-            return None
-        if not isinstance(schedule, dict):
-            raise ValueError(f"schedule must be None or a dict, got {type(schedule).__name__}")
-        unknown = set(schedule) - set(self._SCHEDULE_KEYS)
-        if unknown:
-            raise ValueError(f"schedule has unknown keys {sorted(unknown)}; allowed: {self._SCHEDULE_KEYS}")
-        if "at_step" not in schedule:
-            raise ValueError("schedule['at_step'] is required")
-        r0_new = schedule.get("r0")
-        wind = schedule.get("wind_scale")
-        if wind is not None and (not isinstance(wind, Real) or not math.isfinite(wind) or wind < 0):
-            raise ValueError(f"schedule['wind_scale'] must be >= 0 or None, got {wind!r}")
-        return {
-            "at_step": integer("schedule['at_step']", schedule["at_step"], 0),
-            "r0": self._r0 if r0_new is None else positive("schedule['r0']", r0_new),
-            "wind_scale": 1.0 if wind is None else float(wind),
-            "ramp_steps": integer("schedule['ramp_steps']", schedule.get("ramp_steps", 0), 0),
-        }
-
-    def _ramp(self, k: int) -> float:
-        """Progress a(k) in [0, 1] of the scheduled change at frame k."""
-        s = self.schedule
-        return 0.0 if s is None else ramp_progress(k, s["at_step"], s["ramp_steps"])
-
-    def _wind_scale(self, k: int) -> float:
-        target = 1.0 if self.schedule is None else self.schedule["wind_scale"]
-        return 1.0 + self._ramp(k) * (target - 1.0)
-
-    def _r0_at(self, k: int) -> float:
-        target = self._r0 if self.schedule is None else self.schedule["r0"]
-        return self._r0 + self._ramp(k) * (target - self._r0)
-
     @property
     def r0(self) -> float:
         """Initial Fried parameter (m), the one the layer screens were drawn at."""
@@ -743,16 +534,6 @@ class FrozenFlowAtmosphere:
     def k(self) -> int:
         """Number of frames produced since construction or the last :meth:`reset`."""
         return self._k
-
-    @property
-    def layer_profile(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """The configured (speeds, directions_deg, fractions) of the layers (speeds before the wind scale)."""
-        return self.speeds, self.directions_deg, self.fractions
-
-    def params(self, k: int) -> dict:
-        """Turbulence parameters at frame k: ``dict(r0=r0(k), wind_scale=s(k))``."""
-        k = integer("k", k, 0)
-        return {"r0": self._r0_at(k), "wind_scale": self._wind_scale(k)}
 
     def reset(self) -> None:
         """Return to frame 0: re-seed and rebuild the initial layers, so the frames replay exactly."""
@@ -791,13 +572,14 @@ class FrozenFlowAtmosphere:
         k, n = self._k, self.n_pix
         origins = self._window_origins()
         self._extrude_to(origins)
-        gain = (self._r0_at(k) / self._r0) ** (-5.0 / 6.0)
+        truth = self.schedule.at(k)
+        gain = (truth.r0 / self._r0) ** (-5.0 / 6.0)
         phi = torch.zeros(n, n, device=self.device, dtype=self.dtype)
         for layer, weight, (oy, ox) in zip(self._layers, self._weights, origins):
             iy, ix = math.floor(oy), math.floor(ox)
             block = layer.window(iy, ix, n + 1, n + 1)
             along_x = torch.lerp(block[:, :-1], block[:, 1:], ox - ix)
             phi.add_(torch.lerp(along_x[:-1], along_x[1:], oy - iy), alpha=weight * gain)
-        self._path += self._wind_scale(k)
+        self._path += truth.wind_scale
         self._k = k + 1
         return phi

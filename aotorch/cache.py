@@ -25,6 +25,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from .arguments import ArgumentError
+
 _MAGIC = b"aotorch-cache-v2 "            # + crc32 hex of the payload
 _MAGIC_V1 = b"aotorch-cache-v1 "         # + sha256 hex of the payload (read only)
 
@@ -154,27 +156,27 @@ class Cache:
 
     Parameters
     ----------
-    directory : where entries live; None disables caching (every call computes).
+    cache_dir : where entries live (kept as ``directory``); None disables caching (every call computes).
 
     Raises
     ------
-    ValueError
-        ``directory`` exists and is not a directory, or cannot be created or written.
+    ArgumentError
+        ``cache_dir`` exists and is not a directory, or cannot be created or written.
     """
 
-    def __init__(self, directory: str | None):
-        self.directory = directory
+    def __init__(self, cache_dir: str | None):
+        self.directory = directory = cache_dir
         if directory is None:
             return
         if os.path.exists(directory) and not os.path.isdir(directory):
-            raise ValueError(f"directory {directory!r} is a file, not a directory")
+            raise ArgumentError("cache_dir", f"{directory!r} is a file, not a directory")
         try:
             os.makedirs(directory, exist_ok=True)
             fd, probe = tempfile.mkstemp(dir=directory, prefix=".probe-")
             os.close(fd)
             os.unlink(probe)
         except OSError as err:
-            raise ValueError(f"directory {directory!r} cannot be written ({err.strerror or err})") from None
+            raise ArgumentError("cache_dir", f"{directory!r} cannot be written ({err.strerror or err})") from None
 
     def path(self, prefix: str, key: str) -> str:
         return os.path.join(self.directory, f"{prefix}-{key[:20]}.pt")

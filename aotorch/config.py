@@ -23,12 +23,14 @@ from hydra.errors import HydraException
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
+from .arguments import ArgumentError
 from .cache import USER_CACHE, USER_CACHE_DOC
 from .controllers import CONTROLLERS
-from .samplers import SAMPLER_METHODS
+from .estimation.models import DRIVING_NOISE
+from .estimation.samplers import SAMPLER_METHODS
 from .schema import ConfigError, bounded, check_ranges, described, field_docs, one_of, validate
 from .system import DM_FITS
-from .turbulence_model import DRIVING_NOISE, TurbulencePrior
+from .turbulence import LayerProfile, TurbulencePrior, TurbulenceSchedule
 from .wfs import WFS_MODELS
 
 # aotorch's Hydra plugin (hydra/sweeper=aotorch_grid) is a portion of Hydra's ``hydra_plugins`` namespace package
@@ -107,19 +109,23 @@ class AtmosphereConfig:
         return 1.0 / self.frequency
 
     def check(self, run) -> list[tuple[str, str]]:
-        n = len(self.speeds)
-        out = [(f"atmosphere.{key}", f"must have one entry per layer ({n}), got {len(getattr(self, key))}")
-               for key in ("directions", "fractions") if len(getattr(self, key)) != n]
-        if n == 0:
-            out.append(("atmosphere.speeds", "must list at least one layer"))
-        if abs(sum(self.fractions) - 1) >= 1e-6:
-            out.append(("atmosphere.fractions", f"must sum to 1, got {list(self.fractions)}"))
-        return out
+        try:
+            self.prior()
+        except ArgumentError as err:             # the layer profile is validated where it is built
+            return [(f"atmosphere.{err.argument}", err.detail)]
+        return []
 
     def prior(self) -> TurbulencePrior:
-        """The configured turbulence, as the turbulence model is told it."""
-        return TurbulencePrior(self.r0, self.L0, tuple(self.speeds), tuple(self.directions), tuple(self.fractions),
-                               self.dt)
+        """The configured turbulence, as the laws and the profilers are told it."""
+        return TurbulencePrior(self.r0, self.L0, LayerProfile(self.speeds, self.directions, self.fractions), self.dt)
+
+    def schedule(self, noise_variance: float) -> TurbulenceSchedule:
+        """The true turbulence at each frame: the configured r0 and ``noise_variance`` (the WFS's), and the change."""
+        c = self.change
+        if c is None:
+            return TurbulenceSchedule.stationary(self.r0, noise_variance)
+        return TurbulenceSchedule.change(self.r0, noise_variance, c.at_step, new_r0=c.r0, wind_scale=c.wind_scale,
+                                         new_noise_variance=c.noise_variance, ramp_steps=c.ramp_steps)
 
 
 @dataclass
@@ -153,7 +159,7 @@ class ModelConfig:
         if not CONTROLLERS[run.controller.name].cls.needs_model:
             return []                      # a law without a turbulence model never builds it
         atm = run.atmosphere
-        if self.driving_noise == "frozen_flow" and not any(v * f > 0 for v, f in zip(atm.speeds, atm.fractions)):
+        if self.driving_noise == "frozen_flow" and not atm.prior().layers.moving:
             return [("model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a "
                                             "fraction > 0); a static atmosphere has Q = 0: use model=ar1")]
         return []

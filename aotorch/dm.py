@@ -6,6 +6,7 @@ import math
 import numpy as np
 import torch
 
+from .arguments import ArgumentError
 from .geometry import Geometry
 
 
@@ -24,7 +25,7 @@ class DeformableMirror:
     def __init__(self, geometry: Geometry, coupling: float = 0.3,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64):
         if not 0.0 < coupling < 1.0:
-            raise ValueError(f"coupling must be in (0, 1), got {coupling}")
+            raise ArgumentError("coupling", f"must be in (0, 1), got {coupling}")
         self.geometry, self.coupling = geometry, float(coupling)
         ns, n_pix, d = geometry.n_subaps, geometry.n_pix, geometry.pitch
         x_act = (torch.arange(ns + 1, device=device, dtype=dtype) - ns / 2) * d
@@ -72,7 +73,7 @@ class DeformableMirror:
         cost 2 n_pupil n_act^2 flop (16 m: 1.2e11), meant for up to a few thousand actuators.
         Computed and returned in float64 on the CPU (the caller casts).
         """
-        from .atmosphere import von_karman_covariance
+        from .turbulence import von_karman_covariance
 
         g = self.geometry
         step = g.diameter / 2 ** 16

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.ndimage
 
+from .arguments import ArgumentError
+
 
 @dataclass(frozen=True)
 class Geometry:
@@ -126,12 +128,12 @@ def build_geometry(diameter: float, n_subaps: int, pixels_per_subap: int = 10,
     (too few pixels per subaperture to sample its phase).
     """
     if not (isinstance(diameter, (int, float)) and math.isfinite(diameter) and diameter > 0):
-        raise ValueError(f"diameter must be a positive finite number, got {diameter!r}")
+        raise ArgumentError("diameter", f"must be a positive finite number, got {diameter!r}")
     for name, value in (("n_subaps", n_subaps), ("pixels_per_subap", pixels_per_subap)):
         if not isinstance(value, (int, np.integer)) or value < 2:
-            raise ValueError(f"{name} must be an integer >= 2, got {value!r}")
+            raise ArgumentError(name, f"must be an integer >= 2, got {value!r}")
     if not 0.0 < transmission_threshold <= 1.0:
-        raise ValueError(f"transmission_threshold must be in (0, 1], got {transmission_threshold!r}")
+        raise ArgumentError("transmission_threshold", f"must be in (0, 1], got {transmission_threshold!r}")
     n_pix = n_subaps * pixels_per_subap
     c = (np.arange(n_pix) + 0.5 - n_pix / 2) / (n_pix / 2)
     pupil = (c[None, :] ** 2 + c[:, None] ** 2) <= 1.0
@@ -142,14 +144,14 @@ def build_geometry(diameter: float, n_subaps: int, pixels_per_subap: int = 10,
         for dc in (0, 1):
             act[dr:dr + n_subaps, dc:dc + n_subaps] |= valid
     if not valid.any():
-        raise ValueError(f"transmission_threshold: no subaperture is illuminated to {transmission_threshold} "
+        raise ArgumentError("transmission_threshold", f"no subaperture is illuminated to {transmission_threshold} "
                          f"with {n_subaps} subapertures across")
     q = pixels_per_subap
     pup = pupil.reshape(n_subaps, q, n_subaps, q)
     pairs_x = (pup[..., 1:] & pup[..., :-1]).sum(axis=(1, 3))
     pairs_y = (pup[:, 1:] & pup[:, :-1]).sum(axis=(1, 3))
     if ((pairs_x == 0) | (pairs_y == 0))[valid].any():
-        raise ValueError(f"pixels_per_subap: {q} pixels per subaperture leave a valid subaperture without two "
+        raise ArgumentError("pixels_per_subap", f"{q} pixels per subaperture leave a valid subaperture without two "
                          f"neighbouring pupil pixels; use more pixels or a higher transmission_threshold")
     return Geometry(float(diameter), int(n_subaps), int(pixels_per_subap), float(transmission_threshold),
                     pupil, fraction, valid, act)
@@ -217,9 +219,9 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
       subaperture that has a corner in the domain.
     """
     if domains_per_side < 1:
-        raise ValueError(f"domains_per_side must be >= 1, got {domains_per_side}")
+        raise ArgumentError("domains_per_side", f"must be >= 1, got {domains_per_side}")
     if margin < 0:
-        raise ValueError(f"margin must be >= 0, got {margin}")
+        raise ArgumentError("margin", f"must be >= 0, got {margin}")
     na = geometry.n_subaps + 1
     sizes = _block_sizes(na, domains_per_side)
     if shifted:
@@ -271,7 +273,7 @@ def decompose(geometry: Geometry, domains_per_side: int, margin: int, min_actuat
 def _block_sizes(n: int, blocks: int) -> np.ndarray:
     base, extra = divmod(n, blocks)
     if base == 0:
-        raise ValueError(f"domains_per_side must be <= {n} (actuators per side), got {blocks}")
+        raise ArgumentError("domains_per_side", f"must be <= {n} (actuators per side), got {blocks}")
     sizes = np.full(blocks, base)
     sizes[np.argsort(np.abs(np.arange(blocks) - (blocks - 1) / 2), kind="stable")[:extra]] += 1
     return sizes

@@ -8,6 +8,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from .render import phase_picture
+from .turbulence import LayerProfile, TurbulenceParams
 
 
 class RunLogger:
@@ -37,28 +38,27 @@ class RunLogger:
         for name, value in extra.items():
             w.add_scalar(f"controller/{name}", float(value), k_last)
 
-    def profiler(self, k: int, profiler, truth: Mapping[str, float], layers=None) -> None:
-        """The turbulence parameters in force (truth) next to the profiler's last estimate (the logger may know the
-        truth; the laws may not); ``layers`` = the simulated (speeds, directions, fractions), whose speeds times
-        truth["wind_scale"] are logged next to per-layer estimates."""
+    def profiler(self, k: int, profiler, truth: TurbulenceParams, layers: LayerProfile | None = None) -> None:
+        """The turbulence in force (truth) next to the profiler's last estimate (the logger may know the truth;
+        the laws may not); ``layers``: the simulated layers, whose speeds times the true wind scale are logged
+        next to per-layer estimates."""
         w = self.writer
-        for name, value in truth.items():
-            w.add_scalar(f"turbulence/{name}_true", float(value), k)
+        for name in ("r0", "wind_scale", "noise_variance"):
+            w.add_scalar(f"turbulence/{name}_true", float(getattr(truth, name)), k)
         last = getattr(profiler, "last", None)
-        if last:
-            for name in ("r0", "wind_scale", "noise_variance"):
-                w.add_scalar(f"turbulence/{name}_estimate", float(last[name]), k)
-            if "restarts" in last:                   # the change detector's restarts so far
-                w.add_scalar("turbulence/restarts", float(last["restarts"]), k)
-            if "layer_speeds" in last and layers is not None:
-                speeds, directions, fractions = layers
-                true = {"speed": [truth.get("wind_scale", 1.0) * v for v in speeds], "direction": directions,
-                        "fraction": fractions}
-                for name in ("speed", "direction", "fraction"):
-                    for layer, value in enumerate(last[f"layer_{name}s"]):
-                        w.add_scalar(f"turbulence/layer{layer}_{name}_estimate", float(value), k)
-                        if layer < len(true[name]):
-                            w.add_scalar(f"turbulence/layer{layer}_{name}_true", float(true[name][layer]), k)
+        if last is None:
+            return
+        for name in ("r0", "wind_scale", "noise_variance"):
+            w.add_scalar(f"turbulence/{name}_estimate", float(getattr(last.slopes, name)), k)
+        w.add_scalar("turbulence/restarts", float(last.restarts), k)
+        if last.layers is not None and layers is not None:
+            true = truth.profile(layers)
+            for name in ("speed", "direction", "fraction"):
+                for layer, value in enumerate(getattr(last.layers, f"{name}s")):
+                    w.add_scalar(f"turbulence/layer{layer}_{name}_estimate", float(value), k)
+                    if layer < len(true):
+                        w.add_scalar(f"turbulence/layer{layer}_{name}_true", float(getattr(true, f"{name}s")[layer]),
+                                     k)
 
     def estimate(self, k: int, error_rms: torch.Tensor) -> None:
         """RMS error (rad, piston removed) of the law's prediction of phi_k at the actuators."""

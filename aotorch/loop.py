@@ -7,14 +7,13 @@ import signal
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from tqdm.auto import tqdm
 
 from .controllers.base import Controller, DivergenceError
+from .estimation.profilers import OracleProfiler
 from .metrics import residual_variance
-from .profiler import OracleProfiler
 from .system import System
 
 
@@ -98,7 +97,7 @@ def _sync(device: torch.device) -> None:
 
 def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 0, log_interval: int = 100,
              image_interval: int = 0, logger=None, progress: bool = False, divergence_windows: int = 3,
-             profiler=None, noise_variance: Callable[[int], float] | None = None) -> LoopResult:
+             profiler=None) -> LoopResult:
     """Run ``steps`` frames of the closed loop at the AO frame rate.
 
     Timing convention (frame k, phi_k = atmosphere.step()):
@@ -109,14 +108,15 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
         sigma2_k   = piston-removed variance of residual_k over the pupil.
     At the frame before each log point the law's prediction of phi_{k+1} is compared with the true phase at
     the actuators (piston removed) and logged next to the law's own scalars (e.g. the ensemble spread).
-    ``noise_variance(k)``: the true WFS noise variance at frame k (default: the plant's, constant).
-    ``profiler`` (default: the oracle, :class:`aotorch.profiler.OracleProfiler`) sees y_k and u_{k-2} at each
-    frame; whatever it reports reaches the law through ``controller.turbulence_changed`` before the law's step.
+    The truth at frame k (r0, wind scale, the WFS noise variance) is ``system.schedule.at(k)``.
+    ``profiler`` (default: the oracle, :class:`aotorch.estimation.profilers.OracleProfiler`) sees y_k and
+    u_{k-2} at each frame; whatever it reports reaches the law through ``controller.turbulence_changed``
+    before the law's step.
     Results stay on the device and are copied to the host (and the logger) every ``log_interval`` frames,
     where :class:`DivergenceWatch` (``divergence_windows``) and the law's own checks (``controller.scalars()``)
     may raise DivergenceError. Ctrl-C raises :class:`RunInterrupted` (frames up to the last window are logged).
     """
-    plant, atm = system.plant, system.atmosphere
+    plant, atm, schedule = system.plant, system.atmosphere, system.schedule
     device, dtype, pupil = plant.device, plant.dtype, plant.pupil_index
     atm.reset()
     controller.reset()
@@ -124,11 +124,8 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     # noise on every device (a KF run on CUDA then equals the CPU run to rounding).
     gen = torch.Generator()
     gen.manual_seed(seed + 1_000_003)
-    if noise_variance is None:
-        nominal = plant.noise_variance
-        noise_variance = lambda k: nominal      # noqa: E731
     if profiler is None:
-        profiler = OracleProfiler(atm, noise_variance, plant.noise_variance)
+        profiler = OracleProfiler(schedule)
     profiler.reset()
     p = plant.geometry.n_slopes
     sigma2 = torch.empty(steps, device=device, dtype=dtype)
@@ -155,7 +152,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
             if k % log_interval == 0:
                 frames = range(k, min(k + log_interval, steps))
                 block = torch.randn(len(frames), p, generator=gen, dtype=torch.float64)
-                std = torch.tensor([math.sqrt(noise_variance(j)) for j in frames], dtype=torch.float64)
+                std = torch.tensor([math.sqrt(schedule.at(j).noise_variance) for j in frames], dtype=torch.float64)
                 noise = (std[:, None] * block).to(device=device, dtype=dtype)
             y = s_prev + noise[k % log_interval]
             s_prev = plant.wfs.slopes(residual)
@@ -177,8 +174,7 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
                 with _deferred_interrupt():             # a window is logged whole or not at all
                     if logger is not None:
                         logger.frames(k_window, chunk, window_ms[-1], scalars)
-                        logger.profiler(k, profiler, dict(atm.params(k), noise_variance=noise_variance(k)),
-                                        atm.layer_profile)
+                        logger.profiler(k, profiler, schedule.at(k), atm.layers)
                     t_window, k_window = time.perf_counter(), k + 1
     except KeyboardInterrupt:
         raise RunInterrupted(k, steps, k_window) from None

@@ -10,46 +10,46 @@ import logging
 import math
 import os
 import time
-from typing import Any, Callable, Mapping, NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import torch
 
-from .atmosphere import FrozenFlowAtmosphere, ramp_progress
+from .arguments import ArgumentError
+from .atmosphere import FrozenFlowAtmosphere
 from .cache import Cache, cache_directory, fingerprint, write_json_atomic
 from .config import ModelConfig, RunConfig, parse_config, plain
 from .controllers import CONTROLLERS, build_controller
 from .controllers.base import Controller
 from .dm import DeformableMirror
+from .estimation.estimators import TurbulenceEstimator
+from .estimation.layers import LayerVelocityEstimator
+from .estimation.models import TurbulenceModel, build_model
+from .estimation.profilers import EstimatedProfiler, OracleProfiler
 from .geometry import Geometry, build_geometry, decompose
 from .linalg import get_workers, set_workers
 from .logger import RunLogger
 from .loop import run_loop
 from .memory import check_memory
 from .metrics import coherent_energy
-from .profiler import EstimatedProfiler, OracleProfiler
 from .schema import ConfigError
 from .system import Plant, System
-from .turbulence_model import TurbulenceModel, build_model
 from .wfs import FriedModel, ShackHartmann
 
 log = logging.getLogger("aotorch")
 
 
 @contextlib.contextmanager
-def arguments_of(group: str, schema: Any, renames: Mapping[str, str] | None = None):
-    """Re-raise a component's ValueError ('<argument> ...', the argument named like the field of ``schema`` or
-    mapped by ``renames``) as a ConfigError naming ``<group>.<field>``; other ValueErrors name the group."""
-    renames = dict(renames or {})
-    known = {f.name for f in dataclasses.fields(schema)} | set(renames)
+def arguments_of(group: str, schema: Any, field: str | None = None):
+    """Re-raise a component's ArgumentError about an argument named like a field of ``schema`` as a ConfigError
+    naming ``<group>.<argument>``; any other ValueError names ``<group>.<field>`` (or the group)."""
     try:
         yield
+    except ArgumentError as err:
+        if err.argument in {f.name for f in dataclasses.fields(schema)}:
+            raise ConfigError(f"{group}.{err.argument}: {err.detail}") from None
+        raise ConfigError(f"{group}{'.' + field if field else ''}: {err}") from None
     except ValueError as err:
-        message = str(err)
-        head, _, rest = message.partition(" ")
-        arg = head.rstrip(":")
-        if arg in known:
-            raise ConfigError(f"{group}.{renames.get(arg, arg)}: {rest}") from None
-        raise ConfigError(f"{group}: {message}") from None
+        raise ConfigError(f"{group}{'.' + field if field else ''}: {err}") from None
 
 
 def build_system(run: RunConfig) -> System:
@@ -59,51 +59,46 @@ def build_system(run: RunConfig) -> System:
     check_memory(run, run.sim.max_memory_gb)
     with arguments_of("telescope", t):
         geometry = build_geometry(t.diameter, t.n_subaps, t.pixels_per_subap, t.transmission_threshold)
-    with arguments_of("atmosphere", a, {"directions_deg": "directions", "dt": "frequency"}):
-        change = a.change
-        schedule = None if change is None else {"at_step": change.at_step, "r0": change.r0,
-                                                "wind_scale": change.wind_scale, "ramp_steps": change.ramp_steps}
+    with arguments_of("atmosphere", a):
+        schedule = a.schedule(run.wfs.noise_variance)
         atmosphere = FrozenFlowAtmosphere(
             n_pix=geometry.n_pix, pixel_scale=geometry.pixel_scale, r0=a.r0, L0=a.L0, speeds=a.speeds,
             directions_deg=a.directions, fractions=a.fractions, dt=a.dt, seed=run.sim.seed, device=device,
             dtype=dtype, schedule=schedule)
-    with arguments_of("sim", run.sim, {"directory": "cache_dir"}):
+    with arguments_of("sim", run.sim):
         cache = Cache(cache_directory(run.sim.cache_dir))
-    with arguments_of("dm", run.dm, {"dm_fit": "fit"}):
+    with arguments_of("dm", run.dm):
         plant = Plant(geometry=geometry, wfs=ShackHartmann(geometry, device, dtype, run.wfs.model),
                       fried=FriedModel(geometry, device, dtype), dm=DeformableMirror(geometry, run.dm.coupling, device,
                                                                                     dtype),
                       noise_variance=run.wfs.noise_variance, dm_fit=run.dm.fit or "interpolate", L0=a.L0,
                       device=device, dtype=dtype, cache=cache)
-    return System(plant=plant, atmosphere=atmosphere)
+    return System(plant=plant, atmosphere=atmosphere, schedule=schedule)
 
 
 def build_turbulence_model(run: RunConfig, plant: Plant) -> TurbulenceModel:
     """The run's shared turbulence model (``model`` group, the configured atmosphere as its prior)."""
     m = run.model
-    with arguments_of("model", m, {"kind": "driving_noise", "a": "ar1"}):
+    with arguments_of("model", m):
         return build_model(m.driving_noise, plant.geometry, run.atmosphere.prior(), m.ar1, m.horizon, plant.device,
                            plant.dtype, m.sampler)
 
 
-def noise_schedule(run: RunConfig) -> Callable[[int], float]:
-    """The true WFS noise variance at frame k: the configured one, moving to ``atmosphere.change.noise_variance``
-    (a guide-star flux change) with the change's step or ramp."""
-    n0, change = run.wfs.noise_variance, run.atmosphere.change
-    if change is None or change.noise_variance is None:
-        return lambda k: n0
-    n1, at, ramp = change.noise_variance, change.at_step, change.ramp_steps
-    return lambda k: n0 + ramp_progress(k, at, ramp) * (n1 - n0)
-
-
 def build_profiler(run: RunConfig, system: System):
     """The run's profiler: the oracle (reads the simulator's schedule) or the estimator (sees the plant only)."""
-    p = run.profiler
+    p, plant, prior = run.profiler, system.plant, run.atmosphere.prior()
     if p.name == "oracle":
-        return OracleProfiler(system.atmosphere, noise_schedule(run), run.wfs.noise_variance)
+        return OracleProfiler(system.schedule)
     with arguments_of("profiler", p):
-        return EstimatedProfiler(system.plant, run.atmosphere.prior(), p.window, p.interval, p.warmup, p.tolerance,
-                                 p.lags, p.layers, p.restart, p.restart_window)
+        estimator = TurbulenceEstimator(plant.geometry, plant.fried, prior, window=p.window, lags=p.lags,
+                                        restart=p.restart, restart_window=p.restart_window)
+    layers = None
+    if p.layers:
+        with arguments_of("profiler", p, "layers"):
+            layers = LayerVelocityEstimator(plant.geometry, prior, estimator.statistics.forgetting,
+                                            plant.fried.device, plant.fried.dtype)
+    with arguments_of("profiler", p):
+        return EstimatedProfiler(plant, prior, estimator, layers, p.interval, p.warmup, p.tolerance)
 
 
 class Built(NamedTuple):
@@ -209,8 +204,7 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str,
     try:
         result = run_loop(system, controller, sim.steps, seed=sim.seed, log_interval=sim.log_interval,
                           image_interval=sim.image_interval, logger=logger, progress=sim.progress,
-                          divergence_windows=sim.divergence_windows, profiler=profiler,
-                          noise_variance=noise_schedule(run))
+                          divergence_windows=sim.divergence_windows, profiler=profiler)
     except BaseException:
         logger.writer.close()          # what was logged stays readable; no summary.json
         raise

@@ -7,10 +7,12 @@ from functools import cached_property
 import numpy as np
 import torch
 
+from .arguments import ArgumentError
 from .atmosphere import FrozenFlowAtmosphere
 from .cache import Cache, announced, fingerprint
 from .dm import DeformableMirror
 from .geometry import Geometry
+from .turbulence import TurbulenceSchedule
 from .wfs import FriedModel, ShackHartmann, corner_matrix
 
 DM_FITS = ("interpolate", "minimum_variance")
@@ -42,7 +44,7 @@ class Plant:
 
     def __post_init__(self):
         if self.dm_fit not in DM_FITS:
-            raise ValueError(f"dm_fit must be one of {', '.join(DM_FITS)}, got {self.dm_fit!r}")
+            raise ArgumentError("dm_fit", f"must be one of {', '.join(DM_FITS)}, got {self.dm_fit!r}")
 
     @cached_property
     def pupil(self) -> torch.Tensor:
@@ -117,7 +119,22 @@ class Plant:
 
 @dataclass
 class System:
-    """The plant and the atmosphere that drives it (the loop owns both; a law receives only ``plant``)."""
+    """The plant, the atmosphere that drives it and ``schedule``, the truth at each frame (r0, wind scale, WFS
+    noise): the loop owns all three; a law receives only ``plant``. ``schedule`` None: the atmosphere's, which
+    must then be stationary, with the plant's noise variance."""
 
     plant: Plant
     atmosphere: FrozenFlowAtmosphere
+    schedule: TurbulenceSchedule | None = None
+
+    def __post_init__(self):
+        atm = self.atmosphere
+        if self.schedule is None:
+            if atm.schedule.final != atm.schedule.initial:
+                raise ArgumentError("schedule", "must be the one the atmosphere runs on (its turbulence changes)")
+            self.schedule = TurbulenceSchedule.stationary(atm.r0, self.plant.noise_variance)
+        elif self.schedule is not atm.schedule:
+            raise ArgumentError("schedule", "must be the one the atmosphere runs on (atmosphere.schedule)")
+        if self.schedule.initial.noise_variance != self.plant.noise_variance:
+            raise ArgumentError("schedule", f"must start at the plant's noise variance {self.plant.noise_variance}, "
+                                            f"got {self.schedule.initial.noise_variance}")

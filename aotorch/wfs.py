@@ -10,6 +10,7 @@ import warnings
 import numpy as np
 import torch
 
+from .arguments import ArgumentError
 from .geometry import Geometry
 
 # The Fried stencil: the corners a, b, c, e of a subaperture at (row, col) offsets (0, 0), (0, 1), (1, 0), (1, 1)
@@ -76,7 +77,7 @@ class ShackHartmann:
     def __init__(self, geometry: Geometry, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64,
                  model: str = "fried"):
         if model not in WFS_MODELS:
-            raise ValueError(f"model must be one of {', '.join(WFS_MODELS)}, got {model!r}")
+            raise ArgumentError("model", f"must be one of {', '.join(WFS_MODELS)}, got {model!r}")
         self.geometry, self.model = geometry, model
         self._fried = FriedModel(geometry, device, dtype)
         ns, q = geometry.n_subaps, geometry.pixels_per_subap

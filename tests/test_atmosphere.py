@@ -30,10 +30,12 @@ from aotorch.atmosphere import (
     _screen_spectrum,
     atmosphere_bytes,
     fft_size,
+    von_karman_screens,
+)
+from aotorch.turbulence import (
     piston_removed_variance,
     von_karman_covariance,
     von_karman_psd,
-    von_karman_screens,
     von_karman_structure_function,
 )
 
@@ -530,7 +532,8 @@ def test_schedule_r0_scales_variance():
     a, b = frames(sched, 40), frames(plain, 40)
     for k in range(40):
         r0_k = R0 + min(max((k - 10) / 10, 0.0), 1.0) * (r0_new - R0)
-        assert sched.params(k) == pytest.approx(dict(r0=r0_k, wind_scale=1.0))
+        truth = sched.schedule.at(k)
+        assert (truth.r0, truth.wind_scale) == pytest.approx((r0_k, 1.0))
         torch.testing.assert_close(a[k], b[k] * (r0_k / R0) ** (-5 / 6), rtol=1e-12, atol=1e-12)
     assert sched.r0 == R0
     # Variance ratio after the ramp is (r0_new / r0)^{-5/3}.
@@ -538,14 +541,14 @@ def test_schedule_r0_scales_variance():
     assert float(ratio) == pytest.approx((r0_new / R0) ** (-5 / 3), rel=1e-10)
 
     step_change = FrozenFlowAtmosphere(**base, schedule=dict(at_step=10, r0=r0_new))
-    assert step_change.params(9)["r0"] == R0 and step_change.params(10)["r0"] == r0_new
+    assert step_change.schedule.at(9).r0 == R0 and step_change.schedule.at(10).r0 == r0_new
 
 
 def test_schedule_wind_scale_is_integrated():
     # 12.5 m/s * 2 ms / 5 cm = 0.5 px per frame, doubled from frame 10 on.
     atm = single_layer(12.5, 0.0, schedule=dict(at_step=10, wind_scale=2.0))
-    assert atm.params(9) == dict(r0=R0, wind_scale=1.0)
-    assert atm.params(10) == dict(r0=R0, wind_scale=2.0)
+    assert (atm.schedule.at(9).r0, atm.schedule.at(9).wind_scale) == (R0, 1.0)
+    assert (atm.schedule.at(10).r0, atm.schedule.at(10).wind_scale) == (R0, 2.0)
     phi = frames(atm, 40)
     # Position p(k) = 0.5 sum_{j<k} s(j) px: frames 8 -> 10 move 1 px (no jump
     # at the change), frames 10 -> 11 and 20 -> 21 move 1 px.
@@ -573,7 +576,7 @@ GOOD = dict(n_pix=16, pixel_scale=DX, r0=R0, L0=L0, speeds=[7.5, 15.0], directio
     (dict(speeds=[7.5, -1.0]), "speeds"),
     (dict(fractions=[1.2, -0.2]), "fractions"),
     (dict(fractions=[0.5, 0.49]), "fractions"),
-    (dict(directions_deg=[0.0]), "directions_deg"),
+    (dict(directions_deg=[0.0]), "directions"),
     (dict(fractions=[1.0]), "fractions"),
     (dict(oversample=0.5), "oversample"),
     (dict(schedule=dict(at_step=2, r0=-1.0)), "r0"),

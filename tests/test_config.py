@@ -68,7 +68,7 @@ def test_controller_modules_do_not_parse_config():
 def test_system_and_plant_carry_no_run_config(tmp_path):
     system = build_system(load_run(tmp_path, T4))
     assert not hasattr(system, "config") and not hasattr(system.plant, "config")
-    assert {f.name for f in dataclasses.fields(system)} == {"plant", "atmosphere"}
+    assert {f.name for f in dataclasses.fields(system)} == {"plant", "atmosphere", "schedule"}
     assert not any(f.name == "atmosphere" for f in dataclasses.fields(system.plant))
 
 

@@ -28,16 +28,16 @@ import torch
 from conftest import REPO, load_run
 from omegaconf import OmegaConf
 
-from aotorch.atmosphere import von_karman_covariance
 from aotorch.config import ConfigError
 from aotorch.controllers import CONTROLLERS, build_controller
 from aotorch.controllers.base import DivergenceError
+from aotorch.estimation.models import von_karman_fn
+from aotorch.estimation.samplers import CirculantSampler
 from aotorch.geometry import build_geometry, decompose
 from aotorch.linalg import etkf_analysis
 from aotorch.loop import run_loop
 from aotorch.run import build_run, build_system, build_turbulence_model
-from aotorch.samplers import CirculantSampler
-from aotorch.turbulence_model import von_karman_fn
+from aotorch.turbulence import von_karman_covariance
 
 CONF_DIR = str(REPO / "conf")
 T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "telescope.pixels_per_subap=10",

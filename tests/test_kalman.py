@@ -1,6 +1,6 @@
 """The stationary Kalman filter (aotorch.controllers.kalman) against independent truths.
 
-Model (aotorch.turbulence_model): x_k = [phi_k; phi_{k-1}], A1 = [[a I, 0], [I, 0]], Q_aug = blockdiag((1 - a^2)
+Model (aotorch.estimation.models): x_k = [phi_k; phi_{k-1}], A1 = [[a I, 0], [I, 0]], Q_aug = blockdiag((1 - a^2)
 Sigma, 0), C = [0 D], R = r I. The package solves the n_act-sized Riccati equation of P and claims that the
 augmented 2 n_act DARE solution is Sigma_aug = [[a^2 P + Q, a P], [a P, P]] with gain H = [a K; K]. The truths
 used here: scipy's DARE solver, the Riccati equation itself, an independent reimplementation of the prediction
@@ -17,12 +17,12 @@ import pytest
 import scipy.linalg
 import torch
 
-from aotorch.atmosphere import von_karman_covariance
 from aotorch.config import ConfigError, parse_config
 from aotorch.controllers.kalman import KalmanFilter, augmented_gain, reduced_riccati
 from aotorch.geometry import build_geometry
 from aotorch.linalg import RiccatiError
 from aotorch.run import build_system, build_turbulence_model
+from aotorch.turbulence import TurbulenceParams, von_karman_covariance
 from aotorch.wfs import FriedModel
 
 R0, L0, NOISE = 0.525, 25.0, 0.1
@@ -433,20 +433,20 @@ def _max_rel(a, b):
 def test_retune_changes_gain_to_the_new_model(system):
     kf = _kf(system, mode="retune")
     before = kf.A1H.clone()
-    kf.turbulence_changed({"r0": 0.3, "wind_scale": 1.0})
+    kf.turbulence_changed(TurbulenceParams(0.3, 1.0, kf.plant.noise_variance))
     assert kf.summary()["retunes"] == 1
     assert _max_rel(kf.A1H, before) > 1e-3
     direct = _kf(r0=0.3, mode="stale")
     assert _max_rel(kf.A1H, direct.A1H) < 1e-8
     # back to the initial parameters: the initial gain again
-    kf.turbulence_changed({"r0": R0, "wind_scale": 1.0})
+    kf.turbulence_changed(TurbulenceParams(R0, 1.0, kf.plant.noise_variance))
     assert _max_rel(kf.A1H, before) < 1e-10
 
 
 def test_retune_wind_scales_ar1(system):
     """A wind change maps a -> a^wind_scale (frozen flow); the retuned gain is that of a filter built with it."""
     kf = _kf(system, mode="retune")
-    kf.turbulence_changed({"r0": R0, "wind_scale": 2.0})
+    kf.turbulence_changed(TurbulenceParams(R0, 2.0, kf.plant.noise_variance))
     assert kf.a == pytest.approx(0.98 ** 2)
     direct = _kf(system, ar1=0.98 ** 2)
     assert _max_rel(kf.A1H, direct.A1H) < 1e-8
@@ -455,7 +455,7 @@ def test_retune_wind_scales_ar1(system):
 def test_stale_keeps_gain(system):
     kf = _kf(system, mode="stale")
     before = kf.A1H.clone()
-    kf.turbulence_changed({"r0": 0.3, "wind_scale": 1.0})
+    kf.turbulence_changed(TurbulenceParams(0.3, 1.0, kf.plant.noise_variance))
     assert torch.equal(kf.A1H, before)
     assert kf.a == 0.98
     assert kf.summary()["retunes"] == 0

@@ -22,6 +22,7 @@ from aotorch.config import law_config
 from aotorch.controllers import build_controller
 from aotorch.controllers.base import Controller
 from aotorch.loop import DivergenceError, LoopResult, run_loop
+from aotorch.turbulence import TurbulenceParams, TurbulenceSchedule
 
 
 def pupil_variance(phase: torch.Tensor, pupil: torch.Tensor) -> float:
@@ -34,6 +35,7 @@ class StaticAtmosphere:
     """A frozen phase: the same phi every frame (or only at frame 0 when ``impulse``)."""
 
     r0 = 0.525
+    schedule = TurbulenceSchedule.stationary(0.525, 0.0)
 
     def __init__(self, phi: torch.Tensor, impulse: bool = False):
         self.phi, self.impulse, self.k = phi, impulse, 0
@@ -46,9 +48,6 @@ class StaticAtmosphere:
         if self.impulse and k > 0:
             return torch.zeros_like(self.phi)
         return self.phi.clone()
-
-    def params(self, k: int) -> dict:
-        return {"r0": 0.525, "wind_scale": 1.0}
 
 
 class NaNAfter(Controller):
@@ -186,7 +185,9 @@ def replace(system, atmosphere=None, noise_variance=None):
     """``system`` with another atmosphere and/or another (true and nominal) WFS noise variance."""
     plant = system.plant if noise_variance is None else dataclasses.replace(system.plant,
                                                                             noise_variance=noise_variance)
-    return dataclasses.replace(system, plant=plant, atmosphere=atmosphere or system.atmosphere)
+    atmosphere = atmosphere or system.atmosphere
+    return dataclasses.replace(system, plant=plant, atmosphere=atmosphere,
+                               schedule=atmosphere.schedule if isinstance(atmosphere, SteppedParams) else None)
 
 
 @pytest.fixture(scope="module")
@@ -267,7 +268,7 @@ class Recorder(Controller):
         return self.zeros_command()
 
     def turbulence_changed(self, params):
-        self.events.append(("changed", dict(params)))
+        self.events.append(("changed", params))
 
     def ys(self):
         return [e[1] for e in self.events if e[0] == "y"]
@@ -311,14 +312,11 @@ def test_slope_noise_is_white_with_the_configured_variance(static_system):
 
 
 class SteppedParams(StaticAtmosphere):
-    """Static screen whose reported turbulence parameters change at frame ``at``."""
+    """Static screen whose scheduled turbulence parameters change at frame ``at`` (r0 0.525 -> 0.4 m)."""
 
     def __init__(self, phi, at):
         super().__init__(phi)
-        self.at = at
-
-    def params(self, k):
-        return {"r0": 0.525 if k < self.at else 0.4, "wind_scale": 1.0}
+        self.schedule = TurbulenceSchedule.change(0.525, 0.0, at, new_r0=0.4)
 
 
 def test_turbulence_changed_is_called_once_before_the_frame(static_system, static_phi):
@@ -328,7 +326,7 @@ def test_turbulence_changed_is_called_once_before_the_frame(static_system, stati
     kinds = [e[0] for e in rec.events]
     # the controller learns of the change before it processes y_5 (frame 5), and only once
     assert kinds == ["y"] * 5 + ["changed"] + ["y"] * 4
-    assert rec.events[5][1] == {"r0": 0.4, "wind_scale": 1.0, "noise_variance": 0.0}
+    assert rec.events[5][1] == TurbulenceParams(0.4, 1.0, 0.0)
 
 
 # ---------------------------------------------------------------------------------------------- determinism

@@ -1,4 +1,4 @@
-"""The turbulence model shared by the Kalman-type laws (aotorch.turbulence_model), against independent truths.
+"""The turbulence model shared by the Kalman-type laws (aotorch.estimation.models), against independent truths.
 
 * the frozen-flow driving noise Q_N against a direct 2-D quadrature of the Von Karman PSD times the frozen-flow
   increment filter 2 (1 - cos(2 pi N f.s)) (no Bessel functions, no covariance code);
@@ -18,12 +18,12 @@ import scipy.linalg
 import torch
 from conftest import load_run
 
-from aotorch.atmosphere import von_karman_psd
 from aotorch.config import ConfigError
+from aotorch.estimation.models import frozen_flow_increment_fn
+from aotorch.estimation.samplers import CirculantSampler
 from aotorch.geometry import build_geometry
 from aotorch.run import build_run
-from aotorch.samplers import CirculantSampler
-from aotorch.turbulence_model import frozen_flow_increment_fn
+from aotorch.turbulence import LayerProfile, TurbulenceParams, von_karman_psd
 
 R0, L0, DT = 0.525, 25.0, 0.002
 SPEEDS, DIRECTIONS, FRACTIONS = (7.5, 12.5, 15.0), (0.0, 90.0, 45.0), (0.5, 0.17, 0.33)
@@ -32,6 +32,11 @@ T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "te
       "telescope.transmission_threshold=0.5", "telescope.domains_per_side=2", "telescope.domain_margin=1",
       "telescope.domain_min_actuators=1"]
 
+
+
+def tell(law, r0: float, wind_scale: float, layers: LayerProfile | None = None) -> None:
+    """What a profiler tells ``law``: r0, the wind scale and the layers, the noise unchanged."""
+    law.turbulence_changed(TurbulenceParams(r0, wind_scale, law.plant.noise_variance, layers))
 
 def _psd_quadrature(dy, dx, horizon, f_max=60.0, df=2e-3, n_theta=256):
     """(1/N) sum_l f_l int W(f) 2 (1 - cos(2 pi f.(N s_l))) cos(2 pi f.Delta) d^2f on a polar grid (midpoint rule
@@ -57,7 +62,7 @@ def _psd_quadrature(dy, dx, horizon, f_max=60.0, df=2e-3, n_theta=256):
 @pytest.mark.parametrize("horizon", [5, 20])
 @pytest.mark.parametrize("dy, dx", [(0.0, 0.0), (0.0, 0.5), (0.5, 0.0), (0.5, -1.0)])
 def test_increment_covariance_matches_the_psd(horizon, dy, dx):
-    fn = frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, horizon)
+    fn = frozen_flow_increment_fn(R0, L0, LayerProfile(SPEEDS, DIRECTIONS, FRACTIONS), DT, horizon)
     truth = _psd_quadrature(dy, dx, horizon)
     value = float(fn(np.array(dy), np.array(dx)))
     zero = _psd_quadrature(0.0, 0.0, horizon)
@@ -67,15 +72,15 @@ def test_increment_covariance_matches_the_psd(horizon, dy, dx):
 def test_increment_covariance_follows_the_wind_axis():
     """One layer blowing along +x (direction 0): the increments decorrelate faster along the wind than across
     it, and the same layer along +y is the transpose. A wind scale w is the speed w v."""
-    one = lambda d, w=1.0, v=15.0: frozen_flow_increment_fn(R0, L0, [v], [d], [1.0], DT, 20, w)  # noqa: E731
+    one = lambda d, w=1.0, v=15.0: frozen_flow_increment_fn(R0, L0, LayerProfile([v], [d], [1.0]), DT, 20, w)  # noqa: E731
     along, across = float(one(0.0)(np.array(0.0), np.array(0.5))), float(one(0.0)(np.array(0.5), np.array(0.0)))
     assert along < across
     assert float(one(90.0)(np.array(0.5), np.array(0.0))) == pytest.approx(along, rel=1e-12)
     assert float(one(0.0, 1.5)(np.array(0.0), np.array(0.5))) == pytest.approx(
         float(one(0.0, 1.0, 22.5)(np.array(0.0), np.array(0.5))), rel=1e-12)
     # the random walk's N-frame increment, N Q, grows with N (no saturation before N v dt ~ L0)
-    q = [k * float(frozen_flow_increment_fn(R0, L0, [15.0], [0.0], [1.0], DT, k)(np.array(0.0), np.array(0.0)))
-         for k in (1, 5, 20, 80)]
+    east = LayerProfile([15.0], [0.0], [1.0])
+    q = [k * float(frozen_flow_increment_fn(R0, L0, east, DT, k)(np.array(0.0), np.array(0.0))) for k in (1, 5, 20, 80)]
     assert all(b > a for a, b in zip(q, q[1:]))
 
 
@@ -87,13 +92,14 @@ def geom8():
 def _q_matrix(geometry, horizon=20):
     xy = geometry.actuator_rc.astype(float) * geometry.pitch
     d = xy[:, None, :] - xy[None, :, :]
-    return frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, horizon)(d[..., 0], d[..., 1])
+    fn = frozen_flow_increment_fn(R0, L0, LayerProfile(SPEEDS, DIRECTIONS, FRACTIONS), DT, horizon)
+    return fn(d[..., 0], d[..., 1])
 
 
 @pytest.mark.parametrize("diameter, n_subaps", [(8.0, 16), (16.0, 32)])
 def test_increment_embedding_is_exact(diameter, n_subaps):
     g = build_geometry(diameter, n_subaps, 10, 0.5)
-    fn = frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, 20)
+    fn = frozen_flow_increment_fn(R0, L0, LayerProfile(SPEEDS, DIRECTIONS, FRACTIONS), DT, 20)
     s = CirculantSampler(g, fn, L0, "cpu", F64, "fft")
     Q = _q_matrix(g)
     assert s.clipped_fraction < 1e-12
@@ -102,7 +108,7 @@ def test_increment_embedding_is_exact(diameter, n_subaps):
 
 
 def test_increment_sampler_draws(geom8):
-    fn = frozen_flow_increment_fn(R0, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, 20)
+    fn = frozen_flow_increment_fn(R0, L0, LayerProfile(SPEEDS, DIRECTIONS, FRACTIONS), DT, 20)
     s = CirculantSampler(geom8, fn, L0, "cpu", F64, "fft")
     gen = torch.Generator().manual_seed(5)
     N = 4000
@@ -165,9 +171,9 @@ def test_kf_retune_follows_the_wind(tmp_path):
     configured with those speeds. Within retune_tolerance nothing is re-solved."""
     _, kf = _law(tmp_path, "kf", "controller.mode=retune")
     before = kf.A1H.clone()
-    kf.turbulence_changed({"r0": R0, "wind_scale": 1.01})
+    tell(kf, R0, 1.01)
     assert kf.summary()["retunes"] == 0
-    kf.turbulence_changed({"r0": R0, "wind_scale": 1.5})
+    tell(kf, R0, 1.5)
     assert kf.summary()["retunes"] == 1 and kf.a == 0.999
     fast = [f"atmosphere.speeds=[{', '.join(str(1.5 * v) for v in SPEEDS)}]"]
     _, direct = _law(tmp_path, "kf", *fast)
@@ -177,7 +183,7 @@ def test_kf_retune_follows_the_wind(tmp_path):
 
 def test_ensemble_driving_noise_follows_the_wind(tmp_path):
     _, etkf = _law(tmp_path, "etkf")
-    etkf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5})
+    tell(etkf, 0.35, 1.5)
     fast = [f"atmosphere.speeds=[{', '.join(str(1.5 * v) for v in SPEEDS)}]", "atmosphere.r0=0.35"]
     _, direct = _law(tmp_path, "etkf", *fast)
     torch.testing.assert_close(etkf.model.driving_covariance(), direct.model.driving_covariance(),
@@ -217,7 +223,7 @@ def test_increment_axis_is_that_of_the_simulated_flow(tmp_path, direction):
         keep = (a >= 0) & (b >= 0)
         return float(np.mean(inc[:, a[keep]] * inc[:, b[keep]])) / float(np.mean(inc ** 2))
 
-    fn = frozen_flow_increment_fn(R0, L0, [15.0], [direction], [1.0], DT, 20)
+    fn = frozen_flow_increment_fn(R0, L0, LayerProfile([15.0], [direction], [1.0]), DT, 20)
     q0 = float(fn(np.array(0.0), np.array(0.0)))
     model = lambda dr, dc: float(fn(np.array(dr * g.pitch), np.array(dc * g.pitch))) / q0  # noqa: E731
     for dr, dc in ((0, 1), (1, 0)):
@@ -248,7 +254,7 @@ def test_wind_ramp_rebuilds_the_sampler_in_one_percent_steps(tmp_path, monkeypat
     monkeypatch.setattr(model, "_driving_sampler", lambda w: calls.append(w) or original(w))
     for k in range(501):
         w = 1.0 + 0.5 * k / 500
-        etkf.turbulence_changed({"r0": R0, "wind_scale": w})
+        tell(etkf, R0, w)
         assert abs(model.wind_scale / w - 1) <= model.WIND_STEP + 1e-12
     assert 35 <= len(calls) <= 45, len(calls)
 
@@ -256,13 +262,13 @@ def test_wind_ramp_rebuilds_the_sampler_in_one_percent_steps(tmp_path, monkeypat
 def test_reset_restores_the_configured_model(tmp_path):
     _, kf = _law(tmp_path, "kf", "controller.mode=retune")
     before = kf.A1H.clone()
-    kf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5})
+    tell(kf, 0.35, 1.5)
     assert float((kf.A1H - before).abs().max()) > 0
     kf.reset()
     torch.testing.assert_close(kf.A1H, before, rtol=1e-12, atol=0)
     _, etkf = _law(tmp_path, "etkf")
     Q0 = etkf.model.driving_covariance().clone()
-    etkf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5})
+    tell(etkf, 0.35, 1.5)
     etkf.reset()
     assert etkf.model.wind_scale == 1.0 and etkf.model.scale == 1.0
     torch.testing.assert_close(etkf.model.driving_covariance(), Q0, rtol=0, atol=0)
@@ -271,14 +277,14 @@ def test_reset_restores_the_configured_model(tmp_path):
 # ------------------------------------------------------------------- estimated layers (profiler.layers=true)
 
 
-def test_layer_change_is_the_largest_velocity_or_fraction_step():
-    from aotorch.turbulence_model import layer_change
-    ref = ((10.0, 0.0, 0.5), (10.0, 90.0, 0.5))
-    assert layer_change(ref, ref) == 0
+def test_layer_distance_is_the_largest_velocity_or_fraction_step():
+    rows = LayerProfile.from_rows
+    ref = rows(((10.0, 0.0, 0.5), (10.0, 90.0, 0.5)))
+    assert ref.distance(ref) == 0
     # a quarter turn of layer 0: |dv| = sqrt(2) 10 m/s against v_bar = 10 m/s
-    assert layer_change(((10.0, 90.0, 0.5), (10.0, 90.0, 0.5)), ref) == pytest.approx(math.sqrt(2))
-    assert layer_change(((10.0, 0.0, 0.3), (10.0, 90.0, 0.7)), ref) == pytest.approx(0.2)
-    assert layer_change(ref[:1], ref) == math.inf
+    assert rows(((10.0, 90.0, 0.5), (10.0, 90.0, 0.5))).distance(ref) == pytest.approx(math.sqrt(2))
+    assert rows(((10.0, 0.0, 0.3), (10.0, 90.0, 0.7))).distance(ref) == pytest.approx(0.2)
+    assert rows(((10.0, 0.0, 1.0),)).distance(ref) == math.inf
 
 
 def test_kf_retune_follows_estimated_layers(tmp_path):
@@ -286,12 +292,12 @@ def test_kf_retune_follows_estimated_layers(tmp_path):
     configured layers themselves move nothing; the model's cache state names them and reset restores it."""
     _, kf = _law(tmp_path, "kf", "controller.mode=retune")
     state0, before = kf.model.state(), kf.A1H.clone()
-    kf.turbulence_changed({"r0": R0, "wind_scale": 1.0, "layers": tuple(zip(SPEEDS, DIRECTIONS, FRACTIONS))})
+    tell(kf, R0, 1.0, LayerProfile(SPEEDS, DIRECTIONS, FRACTIONS))
     assert kf.summary()["retunes"] == 0 and kf.model.state() == state0
     turned, fractions = [d + 30.0 for d in DIRECTIONS], (0.4, 0.3, 0.3)
-    kf.turbulence_changed({"r0": R0, "wind_scale": 1.3, "layers": tuple(zip(SPEEDS, turned, fractions))})
+    tell(kf, R0, 1.3, LayerProfile(SPEEDS, turned, fractions))
     assert kf.summary()["retunes"] == 1
-    assert kf.model.state().prior.directions == tuple(turned) and kf.model.state().wind_scale == 1.0
+    assert kf.model.state().prior.layers.directions == tuple(turned) and kf.model.state().wind_scale == 1.0
     _, direct = _law(tmp_path, "kf", f"atmosphere.directions=[{', '.join(map(str, turned))}]",
                      f"atmosphere.fractions=[{', '.join(map(str, fractions))}]")
     assert float((kf.A1H - direct.A1H).abs().max() / direct.A1H.abs().max()) < 1e-8
@@ -302,14 +308,14 @@ def test_kf_retune_follows_estimated_layers(tmp_path):
 
 def test_ensemble_driving_noise_follows_estimated_layers_and_ar1_ignores_them(tmp_path):
     turned = [d + 30.0 for d in DIRECTIONS]
-    layers = tuple(zip(SPEEDS, turned, FRACTIONS))
+    layers = LayerProfile(SPEEDS, turned, FRACTIONS)
     _, etkf = _law(tmp_path, "etkf")
-    etkf.turbulence_changed({"r0": 0.35, "wind_scale": 1.5, "layers": layers})      # the layers win over w
+    tell(etkf, 0.35, 1.5, layers)      # the layers win over w
     _, direct = _law(tmp_path, "etkf", f"atmosphere.directions=[{', '.join(map(str, turned))}]", "atmosphere.r0=0.35")
     torch.testing.assert_close(etkf.model.driving_covariance(), direct.model.driving_covariance(),
                                rtol=1e-10, atol=0)
     _, ar1 = _law(tmp_path, "etkf", "model=ar1")
     _, ar1_w = _law(tmp_path, "etkf", "model=ar1")
-    ar1.turbulence_changed({"r0": R0, "wind_scale": 1.5, "layers": layers})
-    ar1_w.turbulence_changed({"r0": R0, "wind_scale": 1.5})
+    tell(ar1, R0, 1.5, layers)
+    tell(ar1_w, R0, 1.5)
     assert ar1.model.a == ar1_w.model.a and ar1.model.layers is None

@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import copy
 import inspect
 import math
 
@@ -18,9 +19,8 @@ import torch
 from conftest import load_run
 
 from aotorch.loop import run_loop
-from aotorch.run import build_profiler, build_run, noise_schedule
+from aotorch.run import build_profiler, build_run
 from aotorch.schema import ConfigError
-from aotorch.turbulence_model import layer_change
 
 T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "telescope.domains_per_side=2",
       "telescope.domain_margin=1", "telescope.domain_min_actuators=1"]
@@ -43,10 +43,11 @@ def _run(tmp_path, overrides, steps, tripwire=False):
     run = load_run(tmp_path, [*overrides, f"sim.steps={steps}", "sim.burn_in=0"])
     built = build_run(run)
     system = built.system
-    if tripwire:
-        system = type(system)(plant=system.plant, atmosphere=Tripwire(system.atmosphere))
+    if tripwire:                                                # after the System checked its schedule
+        system = copy.copy(system)
+        system.atmosphere = Tripwire(system.atmosphere)
     profiler = build_profiler(run, system)
-    result = run_loop(system, built.controller, steps, profiler=profiler, noise_variance=noise_schedule(run))
+    result = run_loop(system, built.controller, steps, profiler=profiler)
     return run, system, built.controller, profiler, result
 
 
@@ -63,13 +64,13 @@ def test_laws_and_the_estimator_never_touch_the_atmosphere(tmp_path, law, layers
     if layers:                                                  # the layers reached the law's frozen-flow model
         summary = profiler.summary()
         assert len(summary["layer_speeds_estimate"]) == 3 and ctrl.model.layers is not None
-        in_force = tuple(zip(*ctrl.model.layers))
-        assert layer_change(profiler.sent["layers"], in_force) <= ctrl.model.WIND_STEP
+        assert profiler.sent.layers.distance(ctrl.model.layers) <= ctrl.model.WIND_STEP
 
 
-def test_the_oracle_is_the_one_profiler_that_reads_the_atmosphere(tmp_path):
-    _, system, _, _, _ = _run(tmp_path, ["controller=kf", *T4], 20, tripwire=True)
-    assert system.atmosphere.callers == {"aotorch.loop", "aotorch.profiler"}
+def test_the_oracle_reads_the_schedule_not_the_atmosphere(tmp_path):
+    _, system, _, profiler, _ = _run(tmp_path, ["controller=kf", *T4], 20, tripwire=True)
+    assert system.atmosphere.callers == {"aotorch.loop"}
+    assert profiler.schedule is system.schedule
 
 
 def test_estimated_profiler_finds_r0_wind_and_noise_in_closed_loop(tmp_path):
@@ -79,20 +80,20 @@ def test_estimated_profiler_finds_r0_wind_and_noise_in_closed_loop(tmp_path):
                                            "atmosphere.change.at_step=0", "atmosphere.change.r0=0.35",
                                            "atmosphere.change.wind_scale=1.3", "atmosphere.change.noise_variance=0.3"],
                                 1500)
-    est = profiler.last
-    assert abs(est["r0"] / 0.35 - 1) < 0.1, est
-    assert abs(est["wind_scale"] / 1.3 - 1) < 0.1, est
-    assert abs(est["noise_variance"] / 0.3 - 1) < 0.1, est
+    est = profiler.last.slopes
+    assert abs(est.r0 / 0.35 - 1) < 0.1, est
+    assert abs(est.wind_scale / 1.3 - 1) < 0.1, est
+    assert abs(est.noise_variance / 0.3 - 1) < 0.1, est
 
 
 def test_noise_step_changes_the_slopes_and_the_oracle_and_r_follow(tmp_path):
     overrides = ["controller=etkf", "controller.members=8", *T4, "experiment=nonstationary",
                  "atmosphere.change.at_step=30", "atmosphere.change.r0=null", "atmosphere.change.wind_scale=null",
                  "atmosphere.change.noise_variance=1.0", "profiler=oracle"]
-    run, _, ctrl, profiler, _ = _run(tmp_path, overrides, 40)
-    schedule = noise_schedule(run)
-    assert schedule(29) == pytest.approx(0.1) and schedule(30) == pytest.approx(1.0)
-    assert profiler.sent["noise_variance"] == pytest.approx(1.0) and profiler.updates == 1
+    run, system, ctrl, profiler, _ = _run(tmp_path, overrides, 40)
+    schedule = system.schedule
+    assert schedule.at(29).noise_variance == pytest.approx(0.1) and schedule.at(30).noise_variance == pytest.approx(1.0)
+    assert profiler.sent.noise_variance == pytest.approx(1.0) and profiler.updates == 1
     assert float(ctrl.r_inv[0]) == pytest.approx(1.0 / 1.0)      # model_noise 0: R = the new noise
 
 
@@ -106,7 +107,7 @@ def test_slope_noise_follows_the_schedule(tmp_path):
     seen = []
     step = built.controller.step
     built.controller.step = lambda y: seen.append(y.clone()) or step(y)
-    run_loop(built.system, built.controller, 400, noise_variance=noise_schedule(run))
+    run_loop(built.system, built.controller, 400)
     y = torch.stack(seen[2:]).double()
     inc = y[1:] - y[:-1]                          # a static phase: increments are noise only, variance 2 sigma^2
     before, after = float(inc[:190].var()) / 2, float(inc[205:].var()) / 2
@@ -158,20 +159,20 @@ def test_a_detected_change_restarts_the_statistics_and_the_layer_maps(tmp_path):
     restarts = [entry["frame"] for entry in profiler.history if entry.get("restarted")]
     assert restarts == [79], profiler.history
     assert profiler.layers.maps.frames == 100 - 80
-    assert profiler.summary()["profiler_restarts"] == 1 and profiler.last["restarts"] == 1
-    assert "layer_speeds" in profiler.last          # the layers reported before the restart
-    assert abs(profiler.last["noise_variance"] - 1.0) < 0.3, profiler.last
+    assert profiler.summary()["profiler_restarts"] == 1 and profiler.last.restarts == 1
+    assert profiler.last.layers is not None         # the layers reported before the restart
+    assert abs(profiler.last.slopes.noise_variance - 1.0) < 0.3, profiler.last
 
 
 def test_layers_need_a_pupil_of_six_subapertures(tmp_path):
     small = ["telescope.name=t3", "telescope.diameter=2.5", "telescope.n_subaps=5", "telescope.domains_per_side=1",
              "telescope.domain_margin=1", "telescope.domain_min_actuators=1"]
-    with pytest.raises(ConfigError, match=r"^profiler\.layers: per-layer velocities need at least 6 subapertures"):
+    with pytest.raises(ConfigError, match=r"^profiler\.layers: n_subaps must be at least 6 for per-layer velocities"):
         _run(tmp_path, ["profiler=estimated", "profiler.layers=true", *small], 10)
 
 
 def test_a_static_profile_needs_lags(tmp_path):
-    with pytest.raises(ConfigError, match=r"^profiler\.lags: a static profile"):
+    with pytest.raises(ConfigError, match=r"^profiler\.lags: must be given for a static profile"):
         _run(tmp_path, ["profiler=estimated", "atmosphere.speeds=[0.0,0.0,0.0]", "model=ar1", *T4], 10)
 
 
@@ -182,12 +183,16 @@ def test_tensorboard_logs_each_layer_estimate_next_to_its_truth(tmp_path):
 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    from aotorch.estimation.estimators import SlopeEstimate
+    from aotorch.estimation.layers import LayerEstimate
+    from aotorch.estimation.profilers import ProfilerEstimate
     from aotorch.logger import RunLogger
+    from aotorch.turbulence import LayerProfile, TurbulenceParams
     logger = RunLogger(str(tmp_path), burn_in=0)
-    last = dict(r0=0.5, wind_scale=1.4, noise_variance=0.1, layer_speeds=[10.0, 20.0],
-                layer_directions=[1.0, 91.0], layer_fractions=[0.6, 0.4], restarts=1)
-    logger.profiler(99, SimpleNamespace(last=last), dict(r0=0.525, wind_scale=1.5, noise_variance=0.1),
-                    ((7.5, 12.5), (0.0, 90.0), (0.55, 0.45)))
+    last = ProfilerEstimate(99, SlopeEstimate(0.5, 0.1, 1.4, 0.5, 100),
+                            LayerEstimate((10.0, 20.0), (1.0, 91.0), (0.6, 0.4), 0.1), restarts=1)
+    logger.profiler(99, SimpleNamespace(last=last), TurbulenceParams(0.525, 1.5, 0.1),
+                    LayerProfile((7.5, 12.5), (0.0, 90.0), (0.55, 0.45)))
     logger.writer.close()
     acc = EventAccumulator(str(tmp_path))
     acc.Reload()

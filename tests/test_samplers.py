@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from aotorch.estimation.models import von_karman_fn
+from aotorch.estimation.samplers import CirculantSampler
 from aotorch.geometry import build_geometry
-from aotorch.samplers import CirculantSampler
-from aotorch.turbulence_model import von_karman_fn
 
 F64 = torch.float64
 

@@ -9,6 +9,7 @@ import torch
 from ..schema import bounded
 from ..system import Plant
 from ..timing import no_stages
+from ..turbulence import TurbulenceParams
 
 
 class DivergenceError(RuntimeError):
@@ -54,8 +55,9 @@ class Controller:
     def summary(self) -> dict[str, Any]:
         return {}
 
-    def turbulence_changed(self, params) -> None:
-        """The turbulence parameters changed to ``params`` (r0, wind_scale); default: ignore."""
+    def turbulence_changed(self, params: TurbulenceParams) -> None:
+        """The turbulence parameters changed to ``params`` (:class:`aotorch.turbulence.TurbulenceParams`);
+        default: ignore."""
 
     def zeros_command(self) -> torch.Tensor:
         return torch.zeros(self.n_act, device=self.plant.device, dtype=self.plant.dtype)

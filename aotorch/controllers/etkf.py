@@ -8,6 +8,7 @@ import torch
 
 from ..linalg import SOLVERS, apply_transform, ensemble_gram, get_workers, square_root
 from ..schema import bounded, described, one_of
+from ..turbulence import TurbulenceParams
 from .base import Controller, DivergenceError, KalmanTypeConfig, PseudoOpenLoop
 
 PARALLEL_EIGH_WORK = 2 ** 22       # batch m^3 from which the eigendecompositions go to worker threads
@@ -200,11 +201,10 @@ class ETKF(Controller):
         innovation = y_pol - HX.mean(dim=1)
         return (innovation.square().mean() / (HX.var(dim=1).mean() + self.r_var)).sqrt()
 
-    def turbulence_changed(self, params) -> None:
-        """A new (a, Q) from the model (no Riccati solve) and, when given, the new noise variance in R."""
+    def turbulence_changed(self, params: TurbulenceParams) -> None:
+        """A new (a, Q) from the model (no Riccati solve) and the new noise variance in R."""
         self.model.update(params)
-        if "noise_variance" in params:
-            self.set_noise_variance(params["noise_variance"])
+        self.set_noise_variance(params.noise_variance)
 
     def scalars(self) -> dict:
         X = self.forecast.X

@@ -11,6 +11,7 @@ import torch
 from ..cache import announced, fingerprint
 from ..linalg import RiccatiError, flush_tiny, kalman_gain, solve_filter_dare
 from ..schema import bounded, one_of
+from ..turbulence import TurbulenceParams
 from .base import Controller, KalmanTypeConfig, PseudoOpenLoop
 
 CACHE_VERSION = 3
@@ -62,7 +63,7 @@ class KalmanFilter(Controller):
 
         x_{k+1|k} = A1 x_{k|k-1} + A1 H (y_pol_k - [0 D] x_{k|k-1}),   u_k = F phi_{k+1|k},
 
-    (a, Q) from the run's shared :class:`aotorch.turbulence_model.TurbulenceModel`, R = (noise_variance +
+    (a, Q) from the run's shared :class:`aotorch.estimation.models.TurbulenceModel`, R = (noise_variance +
     ``model_noise``) I, F = Plant.fit_matrix (``dm.fit``), shared with the ensemble laws. Per step only
     matrix-vector work. P (the Riccati solution) and the gain formed from it (40 m: 3e12 flop) are cached on
     disk under a fingerprint of the geometry, the model state, R and the solver settings. ``mode=retune`` re-solves
@@ -171,14 +172,14 @@ class KalmanFilter(Controller):
     def prediction(self) -> torch.Tensor:
         return self.x[: self.n_act]
 
-    def turbulence_changed(self, params) -> None:
+    def turbulence_changed(self, params: TurbulenceParams) -> None:
         """``retune``: re-solve when r0^(-5/3), the model's decorrelation rate (:meth:`TurbulenceModel.moved`) or
         the noise variance moved by more than ``retune_tolerance`` (relative) since the last solve, so a ramp or a
         noisy estimate costs a few solves, not one per frame. The new gain is used ``retune_latency`` frames
         later (null: the solve's own time at the frame rate; a gain from the cache keeps the time it took when
         it was computed), the old one until then."""
         cfg = self.cfg
-        noise = params.get("noise_variance", self.noise_variance)
+        noise = params.noise_variance
         noise_moved = abs(noise / self.noise_variance - 1) > cfg.retune_tolerance
         if cfg.mode != "retune" or not (noise_moved or self.model.moved(params, cfg.retune_tolerance)):
             return

@@ -14,18 +14,19 @@ import scipy.ndimage
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from aotorch.atmosphere import FrozenFlowAtmosphere, von_karman_covariance
-from aotorch.geometry import build_geometry
-from aotorch.profiler import (
+from aotorch.arguments import ArgumentError
+from aotorch.atmosphere import FrozenFlowAtmosphere
+from aotorch.estimation.estimators import TurbulenceEstimator
+from aotorch.estimation.layers import LayerVelocityEstimator, difference_kernels
+from aotorch.estimation.statistics import (
     DIFFERENCES,
     SLOPES,
     LaggedDifferenceMaps,
-    LayerVelocityEstimator,
     SlopeStatistics,
-    TurbulenceEstimator,
-    difference_kernels,
     neighbour_differences,
 )
+from aotorch.geometry import build_geometry
+from aotorch.turbulence import LayerProfile, TurbulencePrior, von_karman_covariance
 from aotorch.wfs import FriedModel, ShackHartmann
 
 R0, L0, DT = 0.525, 25.0, 0.002
@@ -57,12 +58,17 @@ def with_noise(slopes: torch.Tensor, noise_variance: float, seed: int) -> torch.
     return slopes + math.sqrt(noise_variance) * noise
 
 
+def prior(speeds=SPEEDS, directions=DIRECTIONS, fractions=FRACTIONS, L0=L0, dt=DT) -> TurbulencePrior:
+    """The configured turbulence a real system is told (its r0 is not used by the estimators)."""
+    return TurbulencePrior(R0, L0, LayerProfile(speeds, directions, fractions), dt)
+
+
 def estimator(geometry, **kwargs) -> TurbulenceEstimator:
     """The estimator with the configured (w = 1) profile, as a real system would build it."""
-    return TurbulenceEstimator(geometry, FriedModel(geometry), L0, SPEEDS, DIRECTIONS, FRACTIONS, DT, **kwargs)
+    return TurbulenceEstimator(geometry, FriedModel(geometry), prior(), **kwargs)
 
 
-def estimate(est: TurbulenceEstimator, slopes: torch.Tensor) -> dict:
+def estimate(est: TurbulenceEstimator, slopes: torch.Tensor):
     est.reset()
     for y in slopes:
         est.update(y)
@@ -98,7 +104,7 @@ def relative_errors(est, clean, noise_variance, r0=R0, wind_scale=1.0):
     out = []
     for seed, slopes in clean.items():
         e = estimate(est, with_noise(slopes, noise_variance, seed))
-        out.append([e["r0"] / r0 - 1, e["noise_variance"] / noise_variance - 1, e["wind_scale"] / wind_scale - 1])
+        out.append([e.r0 / r0 - 1, e.noise_variance / noise_variance - 1, e.wind_scale / wind_scale - 1])
     return np.array(out)
 
 
@@ -152,7 +158,7 @@ def test_lag0_extrapolation_bias_is_small(est, clean):
         c = est.statistics.moments()[DIFFERENCES]
         for name, lag0 in (("linear", 2 * c[1] - c[2]), ("5/3 law", c[1] + (c[1] - c[2]) / (2 ** (5 / 3) - 1))):
             err[name].append((c[0] - lag0) / 2 / noise - 1)
-        err["fitted beta"].append(e["noise_variance"] / noise - 1)
+        err["fitted beta"].append(e.noise_variance / noise - 1)
     print("\nnoise 0.01, relative errors of sigma_w^2:", {k: np.round(v, 3) for k, v in err.items()})
     assert np.all(np.abs(err["fitted beta"]) < 0.10)
     assert np.all(np.array(err["5/3 law"]) < -0.10) and np.all(np.array(err["linear"]) < -0.5)
@@ -181,17 +187,17 @@ def test_restart_follows_a_step_and_ignores_stationary_sampling_noise(geometry, 
         detector.update(y)
         plain.update(y)
         if k >= 500 and k % 100 == 0:
-            restarted += [k] if detector.estimate()["restarted"] else []
+            restarted += [k] if detector.estimate().restarted else []
     e, lagging = detector.estimate(), plain.estimate()
     assert restarted == [1100] and detector.restarts == 1
-    assert abs(e["r0"] / 0.35 - 1) < 0.08 and abs(e["wind_scale"] / 1.5 - 1) < 0.10, e
-    assert abs(lagging["r0"] / 0.35 - 1) > 0.15, lagging
+    assert abs(e.r0 / 0.35 - 1) < 0.08 and abs(e.wind_scale / 1.5 - 1) < 0.10, e
+    assert abs(lagging.r0 / 0.35 - 1) > 0.15, lagging
     for seed, stationary in clean.items():
         detector.reset()
         for k, y in enumerate(with_noise(stationary, 0.1, seed), start=1):
             detector.update(y)
             if k >= 150 and k % 50 == 0:
-                assert not detector.estimate()["restarted"], (seed, k)
+                assert not detector.estimate().restarted, (seed, k)
         assert detector.restarts == 0
 
 
@@ -206,17 +212,17 @@ def test_estimator_sees_only_slopes(geometry, est, clean):
     assert not any("atm" in name for name in params)
     atm = atmosphere(geometry, R0, 1.0, 10, 0)
     with pytest.raises(ValueError, match="geometry"):
-        TurbulenceEstimator(atm, FriedModel(geometry), L0, SPEEDS, DIRECTIONS, FRACTIONS, DT)
-    with pytest.raises(ValueError, match="L0"):
-        TurbulenceEstimator(geometry, FriedModel(geometry), atm, SPEEDS, DIRECTIONS, FRACTIONS, DT)
+        TurbulenceEstimator(atm, FriedModel(geometry), prior())
+    with pytest.raises(ValueError, match="prior"):
+        TurbulenceEstimator(geometry, FriedModel(geometry), atm)
     with pytest.raises(ValueError, match="y_pol"):
         est.update(atm)
     slopes = with_noise(clean[0], 0.1, 0)
     assert estimate(est, slopes) == estimate(estimator(geometry), slopes.clone())
     white = with_noise(torch.zeros_like(slopes), 0.5, 7)
     e = estimate(est, white)
-    assert e["noise_variance"] == pytest.approx(0.5, rel=0.02)
-    assert e["r0"] > 10.0 and e["r0_trace"] > 10.0
+    assert e.noise_variance == pytest.approx(0.5, rel=0.02)
+    assert e.r0 > 10.0 and e.r0_trace > 10.0
 
 
 # ---------------------------------------------------------------- the model and the running statistics
@@ -266,27 +272,36 @@ def test_statistics_are_the_forgotten_lagged_means(geometry):
 
 def test_float32_slopes_stay_float32(geometry, clean):
     fried = FriedModel(geometry, dtype=torch.float32)
-    est32 = TurbulenceEstimator(geometry, fried, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT)
+    est32 = TurbulenceEstimator(geometry, fried, prior())
     slopes = with_noise(clean[1], 0.1, 1)
     e32 = estimate(est32, slopes.float())
     assert est32.statistics._sums.dtype == torch.float32
     e64 = estimate(estimator(geometry), slopes)
     for key in ("r0", "noise_variance", "wind_scale"):
-        assert e32[key] == pytest.approx(e64[key], rel=1e-3)
+        assert getattr(e32, key) == pytest.approx(getattr(e64, key), rel=1e-3)
     with pytest.raises(ValueError, match="y_pol"):
         est32.update(slopes[0])
 
 
 @pytest.mark.parametrize("kwargs, name", [
     (dict(L0=-1.0), "L0"), (dict(dt=0.0), "dt"), (dict(speeds=(7.5, -1.0, 15.0)), "speeds"),
-    (dict(directions_deg=(0.0, 90.0)), "directions_deg"), (dict(fractions=(0.5, 0.5, 0.5)), "fractions"),
+    (dict(directions=(0.0, 90.0)), "directions"), (dict(fractions=(0.5, 0.5, 0.5)), "fractions"),
+])
+def test_invalid_priors_are_named(kwargs, name):
+    """The prior and its layer profile validate themselves, once; the error carries the field it is about."""
+    with pytest.raises(ArgumentError) as err:
+        prior(**kwargs)
+    assert err.value.argument == name
+
+
+@pytest.mark.parametrize("kwargs, name", [
     (dict(window=0.5), "window"), (dict(lags=2), "lags"), (dict(wind_range=(1.2, 3.0)), "wind_range"),
     (dict(restart=-0.1), "restart"), (dict(restart=0.1, restart_window=0.5), "restart_window"),
 ])
 def test_invalid_arguments_are_named(geometry, kwargs, name):
-    args = dict(L0=L0, speeds=SPEEDS, directions_deg=DIRECTIONS, fractions=FRACTIONS, dt=DT) | kwargs
-    with pytest.raises(ValueError, match=name):
-        TurbulenceEstimator(geometry, FriedModel(geometry), **args)
+    with pytest.raises(ArgumentError) as err:
+        TurbulenceEstimator(geometry, FriedModel(geometry), prior(), **kwargs)
+    assert err.value.argument == name
 
 
 def test_estimate_needs_more_than_lags_frames(geometry, est, clean):
@@ -303,7 +318,7 @@ def test_estimate_needs_more_than_lags_frames(geometry, est, clean):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_update_does_not_synchronise_on_cuda(geometry, clean):
     fried = FriedModel(geometry, device="cuda")
-    est_gpu = TurbulenceEstimator(geometry, fried, L0, SPEEDS, DIRECTIONS, FRACTIONS, DT)
+    est_gpu = TurbulenceEstimator(geometry, fried, prior())
     slopes = with_noise(clean[2], 0.1, 2).cuda()
     torch.cuda.set_sync_debug_mode("error")
     try:
@@ -313,14 +328,14 @@ def test_update_does_not_synchronise_on_cuda(geometry, clean):
         torch.cuda.set_sync_debug_mode("default")
     e_gpu, e_cpu = est_gpu.estimate(), estimate(estimator(geometry), slopes.cpu())
     for key in ("r0", "noise_variance", "wind_scale"):
-        assert e_gpu[key] == pytest.approx(e_cpu[key], rel=1e-7)
+        assert getattr(e_gpu, key) == pytest.approx(getattr(e_cpu, key), rel=1e-7)
 
 
 # ---------------------------------------------------------------- per-layer velocities (SLODAR-like)
 
 
 def layer_estimator(geometry, directions=DIRECTIONS, forgetting=1.0) -> LayerVelocityEstimator:
-    return LayerVelocityEstimator(geometry, L0, SPEEDS, directions, FRACTIONS, DT, forgetting)
+    return LayerVelocityEstimator(geometry, prior(directions=directions), forgetting)
 
 
 def layer_errors(est: LayerVelocityEstimator, slopes: torch.Tensor, wind_scale: float = 1.0) -> np.ndarray:
@@ -333,12 +348,12 @@ def layer_errors(est: LayerVelocityEstimator, slopes: torch.Tensor, wind_scale: 
     true_v = np.array([[wind_scale * v * math.cos(math.radians(t)), wind_scale * v * math.sin(math.radians(t))]
                        for v, t in zip(SPEEDS, DIRECTIONS)])
     est_v = np.array([[v * math.cos(math.radians(t)), v * math.sin(math.radians(t))]
-                      for v, t in zip(e["speeds"], e["directions"])])
+                      for v, t in zip(e.speeds, e.directions)])
     rows, cols = linear_sum_assignment(np.linalg.norm(true_v[:, None] - est_v[None], axis=2))
     out = []
     for i, j in zip(rows, cols):
-        turn = (e["directions"][j] - DIRECTIONS[i] + 180.0) % 360.0 - 180.0
-        out.append([e["speeds"][j] / (wind_scale * SPEEDS[i]) - 1, turn, e["fractions"][j] - FRACTIONS[i]])
+        turn = (e.directions[j] - DIRECTIONS[i] + 180.0) % 360.0 - 180.0
+        out.append([e.speeds[j] / (wind_scale * SPEEDS[i]) - 1, turn, e.fractions[j] - FRACTIONS[i]])
     return np.array(out)
 
 
@@ -438,8 +453,8 @@ def error_vs_frames(geometry, noise_levels, checkpoints, seeds=SEEDS, window=mat
                 est.update(y)
                 if k in checkpoints:
                     e = est.estimate()
-                    out[n, checkpoints.index(k), s] = [e["r0"] / R0 - 1, e["noise_variance"] / noise - 1,
-                                                       e["wind_scale"] - 1]
+                    out[n, checkpoints.index(k), s] = [e.r0 / R0 - 1, e.noise_variance / noise - 1,
+                                                       e.wind_scale - 1]
     return out
 
 
@@ -467,8 +482,8 @@ def tracking(geometry, windows, seeds=(0, 1, 2), frames=4000, change=1500, every
                 est.update(y)
                 if k == checks[c]:
                     e, after = est.estimate(), k > change
-                    err[w, s, c] = [e["r0"] / (0.35 if after else R0) - 1, e["noise_variance"] / 0.1 - 1,
-                                    e["wind_scale"] / (1.5 if after else 1.0) - 1]
+                    err[w, s, c] = [e.r0 / (0.35 if after else R0) - 1, e.noise_variance / 0.1 - 1,
+                                    e.wind_scale / (1.5 if after else 1.0) - 1]
                     c = min(c + 1, len(checks) - 1)
             if restart:
                 print(f"seed {seed}, window {window}, restart {restart}: {est.restarts} restart(s)")

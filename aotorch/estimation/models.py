@@ -13,7 +13,7 @@ Two driving-noise laws, one class each behind the interface of :class:`Turbulenc
   divided by N (:func:`frozen_flow_increment_fn`): a random walk whose N-frame increments are those of frozen flow.
 
 Both Q are stationary covariance functions of the actuator separation, sampled exactly by circulant embedding
-(:mod:`aotorch.samplers`). The app builds one model per run (:func:`build_model`) and hands it to every
+(:mod:`aotorch.estimation.samplers`). The app builds one model per run (:func:`build_model`) and hands it to every
 Kalman-type law, so a loss against the KF measures the ensemble approximation alone.
 """
 from __future__ import annotations
@@ -21,29 +21,16 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 import torch
 
-from .atmosphere import von_karman_covariance
-from .geometry import Geometry
+from ..arguments import ArgumentError
+from ..geometry import Geometry
+from ..turbulence import LayerProfile, TurbulenceParams, TurbulencePrior, von_karman_covariance
 from .samplers import CirculantSampler, CovarianceFn
 
 DRIVING_NOISE = ("ar1", "frozen_flow")
-
-
-@dataclass(frozen=True)
-class TurbulencePrior:
-    """What the model is told about the turbulence at the start: r0 (m), L0 (m), the layers' speeds (m/s),
-    directions (deg from +x), Cn2 fractions, and the frame period dt (s)."""
-
-    r0: float
-    L0: float
-    speeds: tuple[float, ...]
-    directions: tuple[float, ...]
-    fractions: tuple[float, ...]
-    dt: float
 
 
 @dataclass(frozen=True)
@@ -66,7 +53,7 @@ def von_karman_fn(r0: float, L0: float) -> CovarianceFn:
     return lambda dy, dx: von_karman_covariance(np.hypot(dy, dx), r0, L0)
 
 
-def frozen_flow_increment_fn(r0: float, L0: float, speeds, directions_deg, fractions, dt: float, horizon: int,
+def frozen_flow_increment_fn(r0: float, L0: float, layers: LayerProfile, dt: float, horizon: int,
                              wind_scale: float = 1.0) -> CovarianceFn:
     r"""Covariance function of the per-frame driving noise of the frozen-flow random walk (rad^2):
 
@@ -81,15 +68,15 @@ def frozen_flow_increment_fn(r0: float, L0: float, speeds, directions_deg, fract
     that of the phase (f^{-11/3}), its spectrum sum_l f_l 2 (1 - cos(2 pi N f.s_l)) W(f) / N puts the change where
     frozen flow puts it (high spatial frequencies move fastest).
     """
-    layers = []
-    for v, th, f in zip(speeds, directions_deg, fractions):
+    shifts = []
+    for v, th, f in layers.rows():
         t = math.radians(th)
-        layers.append((f, horizon * wind_scale * v * dt * math.sin(t), horizon * wind_scale * v * dt * math.cos(t)))
+        shifts.append((f, horizon * wind_scale * v * dt * math.sin(t), horizon * wind_scale * v * dt * math.cos(t)))
 
     def fn(dy, dx):
         out = 2.0 * von_karman_covariance(np.hypot(dy, dx), r0, L0)
         q = np.zeros_like(out)
-        for f, sy, sx in layers:
+        for f, sy, sx in shifts:
             q += f * (out - von_karman_covariance(np.hypot(dy - sy, dx - sx), r0, L0)
                       - von_karman_covariance(np.hypot(dy + sy, dx + sx), r0, L0))
         return q / horizon
@@ -107,28 +94,29 @@ class TurbulenceModel:
     ----------
     geometry : actuator grid.
     prior : the configured turbulence.
-    a : the AR1 coefficient a0, in (0, 1).
+    ar1 : the AR1 coefficient a0, in (0, 1).
     horizon : N (frames, >= 1), used by the frozen-flow law.
     device, dtype : of the samples.
-    method : sampler method (``auto`` | ``fft`` | ``cholesky``, see :class:`aotorch.samplers.CirculantSampler`).
+    method : sampler method (``auto`` | ``fft`` | ``cholesky``, see
+        :class:`aotorch.estimation.samplers.CirculantSampler`).
     """
 
     kind = "base"
 
-    def __init__(self, geometry: Geometry, prior: TurbulencePrior, a: float, horizon: int, device, dtype,
+    def __init__(self, geometry: Geometry, prior: TurbulencePrior, ar1: float, horizon: int, device, dtype,
                  method: str = "auto"):
-        if not 0.0 < a < 1.0:
-            raise ValueError(f"a must be in (0, 1), got {a}")
+        if not 0.0 < ar1 < 1.0:
+            raise ArgumentError("ar1", f"must be in (0, 1), got {ar1}")
         if horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
-        self.geometry, self.prior, self.a0, self.horizon = geometry, prior, float(a), int(horizon)
+            raise ArgumentError("horizon", f"must be >= 1, got {horizon}")
+        self.geometry, self.prior, self.a0, self.horizon = geometry, prior, float(ar1), int(horizon)
         self.device, self.dtype, self.method = device, dtype, method
         self.sigma = CirculantSampler(geometry, von_karman_fn(prior.r0, prior.L0), prior.L0, device, dtype, method)
         self.a, self.scale, self.wind_scale = self.a0, 1.0, 1.0
-        self.layers = None           # (speeds, directions, fractions) in force when a profiler gave them
+        self.layers: LayerProfile | None = None        # the layers in force when a profiler gave them
         self.driving = self.driving0 = self._driving_sampler(1.0)
 
-    def _driving_sampler(self, wind_scale: float, layers=None) -> CirculantSampler:
+    def _driving_sampler(self, wind_scale: float, layers: LayerProfile | None = None) -> CirculantSampler:
         raise NotImplementedError
 
     @property
@@ -136,8 +124,8 @@ class TurbulenceModel:
         """Q = driving_factor * driving.covariance()."""
         raise NotImplementedError
 
-    def target(self, params: Mapping[str, float]) -> tuple[float, float, float]:
-        """(a, scale, wind_scale) of the model for turbulence parameters {r0, wind_scale}."""
+    def target(self, params: TurbulenceParams) -> tuple[float, float, float]:
+        """(a, scale, wind_scale) of the model for the turbulence parameters (their r0 and wind scale)."""
         raise NotImplementedError
 
     def rate_change(self, a: float, w: float) -> float:
@@ -150,8 +138,7 @@ class TurbulenceModel:
         configured layers keeps its key."""
         prior = self.prior
         if self.layers is not None:
-            speeds, directions, fractions = self.layers
-            prior = dataclasses.replace(prior, speeds=speeds, directions=directions, fractions=fractions)
+            prior = dataclasses.replace(prior, layers=self.layers)
         return ModelState(self.kind, self.a0, self.horizon, prior, self.sigma.T, self.a, self.scale,
                           self.wind_scale)
 
@@ -170,16 +157,16 @@ class TurbulenceModel:
         """V ~ N(0, Q) [n_act, m]."""
         return self.driving.sample(m, generator, math.sqrt(self.driving_factor))
 
-    def _scale(self, params: Mapping[str, float]) -> tuple[float, float]:
-        return (params["r0"] / self.prior.r0) ** (-5.0 / 3.0), max(params["wind_scale"], 1e-6)
+    def _scale(self, params: TurbulenceParams) -> tuple[float, float]:
+        return (params.r0 / self.prior.r0) ** (-5.0 / 3.0), max(params.wind_scale, 1e-6)
 
-    def moved(self, params: Mapping[str, float], tolerance: float) -> bool:
+    def moved(self, params: TurbulenceParams, tolerance: float) -> bool:
         """True when r0^(-5/3) or the decorrelation rate moved by more than ``tolerance`` (relative) from the
         model in force."""
         a, scale, w = self.target(params)
         return abs(scale / self.scale - 1) > tolerance or abs(self.rate_change(a, w) - 1) > tolerance
 
-    def update(self, params: Mapping[str, float]) -> None:
+    def update(self, params: TurbulenceParams) -> None:
         """Put the model for ``params`` in force."""
         raise NotImplementedError
 
@@ -190,12 +177,12 @@ class TurbulenceModel:
 
 class AR1Model(TurbulenceModel):
     """The paper's AR1 law: Q = (1 - a^2) s Sigma_phi; a wind scale w maps a -> a0^w (a = exp(-v dt / l) for a
-    frozen-flow decorrelation length l). Per-layer velocities (``params["layers"]``) have no place in it: it
+    frozen-flow decorrelation length l). Per-layer velocities (``params.layers``) have no place in it: it
     follows the wind scale alone."""
 
     kind = "ar1"
 
-    def _driving_sampler(self, wind_scale: float, layers=None) -> CirculantSampler:
+    def _driving_sampler(self, wind_scale: float, layers: LayerProfile | None = None) -> CirculantSampler:
         return self.sigma
 
     @property
@@ -206,7 +193,7 @@ class AR1Model(TurbulenceModel):
         scale, w = self._scale(params)
         a = self.a0 ** w
         if not 0.0 < a < 1.0:
-            raise ValueError(f"the wind scale {w} gives a = {a}, outside (0, 1)")
+            raise ArgumentError("wind_scale", f"{w} gives a = {a}, outside (0, 1)")
         return a, scale, w
 
     def rate_change(self, a, w):
@@ -220,9 +207,9 @@ class FrozenFlowModel(TurbulenceModel):
     """Q = s Q_N (:func:`frozen_flow_increment_fn`, N = ``horizon`` frames, the prior's layer velocities times the
     wind scale w); a = a0 is kept (it only damps the random walk). Q follows the wind in steps of ``WIND_STEP``
     (relative), so a ramp rebuilds the sampler about 40 times, not once per frame. Estimated layers
-    (``params["layers"]``: (speed, direction, fraction) per layer, from ``profiler.layers=true``) replace the
-    prior's speeds, directions and fractions in Q_N (with w = 1); they move the model when
-    :meth:`layer_change` exceeds ``WIND_STEP``.
+    (``params.layers``, from ``profiler.layers=true``) replace the prior's layers in Q_N (with w = 1); they move
+    the model when their :meth:`~aotorch.turbulence.LayerProfile.distance` from the layers in force exceeds
+    ``WIND_STEP``.
 
     .. note:: The model knows the layers' velocities as it knows r0 and L0 (from the prior or a profiler); it
        is a random walk, not a predictor of the flow (a shift operator in A1 would be)."""
@@ -230,15 +217,15 @@ class FrozenFlowModel(TurbulenceModel):
     kind = "frozen_flow"
     WIND_STEP = 0.01
 
-    def __init__(self, geometry, prior, a, horizon, device, dtype, method="auto"):
-        if not any(v * f > 0 for v, f in zip(prior.speeds, prior.fractions)):
-            raise ValueError("prior: frozen_flow needs a moving layer (a static atmosphere has Q = 0)")
-        super().__init__(geometry, prior, a, horizon, device, dtype, method)
+    def __init__(self, geometry, prior, ar1, horizon, device, dtype, method="auto"):
+        if not prior.layers.moving:
+            raise ArgumentError("driving_noise", "frozen_flow needs a moving layer (a static atmosphere has Q = 0)")
+        super().__init__(geometry, prior, ar1, horizon, device, dtype, method)
 
-    def _driving_sampler(self, wind_scale: float, layers=None) -> CirculantSampler:
+    def _driving_sampler(self, wind_scale: float, layers: LayerProfile | None = None) -> CirculantSampler:
         p = self.prior
-        speeds, directions, fractions = layers if layers is not None else (p.speeds, p.directions, p.fractions)
-        fn = frozen_flow_increment_fn(p.r0, p.L0, speeds, directions, fractions, p.dt, self.horizon, wind_scale)
+        fn = frozen_flow_increment_fn(p.r0, p.L0, layers if layers is not None else p.layers, p.dt, self.horizon,
+                                      wind_scale)
         return CirculantSampler(self.geometry, fn, p.L0, self.device, self.dtype, self.method)
 
     @property
@@ -252,30 +239,23 @@ class FrozenFlowModel(TurbulenceModel):
     def rate_change(self, a, w):
         return w / self.wind_scale
 
-    def _profile(self):
-        """(speeds, directions, fractions) in force: the estimated layers, or the prior's at the wind scale."""
-        if self.layers is not None:
-            return self.layers
-        p = self.prior
-        return tuple(self.wind_scale * v for v in p.speeds), p.directions, p.fractions
-
-    def layer_change(self, layers) -> float:
-        """:func:`layer_change` of ``layers`` ((speed, direction, fraction), ...) from the profile in force."""
-        return layer_change(layers, tuple(zip(*self._profile())))
+    def profile(self) -> LayerProfile:
+        """The layers in force: the estimated ones, or the prior's at the wind scale."""
+        return self.layers if self.layers is not None else self.prior.layers.scaled(self.wind_scale)
 
     def moved(self, params, tolerance):
-        if params.get("layers") is None:
+        if params.layers is None:
             return super().moved(params, tolerance)
         a, scale, w = self.target(params)
-        return abs(scale / self.scale - 1) > tolerance or self.layer_change(params["layers"]) > tolerance
+        return abs(scale / self.scale - 1) > tolerance or params.layers.distance(self.profile()) > tolerance
 
     def update(self, params):
         a, scale, w = self.target(params)
-        layers = params.get("layers")
+        layers = params.layers
         if layers is not None:
             # the estimated layers replace the prior's (w = 1 relative to them); rebuilt in WIND_STEP steps
-            if self.layers is None or self.layer_change(layers) > self.WIND_STEP:
-                self.layers = _columns(layers)
+            if self.layers is None or layers.distance(self.profile()) > self.WIND_STEP:
+                self.layers = layers
                 self.driving, self.wind_scale = self._driving_sampler(1.0, self.layers), 1.0
         elif self.layers is not None or (w != 1.0 and abs(w / self.wind_scale - 1) > self.WIND_STEP):
             self.layers = None
@@ -285,46 +265,16 @@ class FrozenFlowModel(TurbulenceModel):
         self.a, self.scale = a, scale
 
 
-def layer_change(layers, reference) -> float:
-    r"""How far the layer profile ``layers`` is from ``reference`` (both ((speed m/s, direction deg, fraction),
-    ...)): max_l |v_l - v'_l| / v_bar' over the velocity vectors, v_bar' = (sum_l f'_l |v'_l|^(5/3))^(3/5) of
-    the reference, or max_l |f_l - f'_l|, whichever is larger; inf for profiles of different lengths."""
-    layers, reference = [tuple(map(float, x)) for x in layers], [tuple(map(float, x)) for x in reference]
-    if len(layers) != len(reference) or not layers:
-        return math.inf
-    v_bar = sum(f * s ** (5.0 / 3.0) for s, _, f in reference) ** 0.6
-
-    def velocity(s, d):
-        return s * math.cos(math.radians(d)), s * math.sin(math.radians(d))
-
-    dv = max(math.dist(velocity(s, d), velocity(s0, d0)) for (s, d, _), (s0, d0, _) in zip(layers, reference))
-    return max(dv / max(v_bar, 1e-12), max(abs(f - f0) for (_, _, f), (_, _, f0) in zip(layers, reference)))
-
-
-def _columns(layers) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-    """((speed, direction, fraction), ...) -> (speeds, directions, fractions), checked."""
-    try:
-        rows = [tuple(float(v) for v in layer) for layer in layers]
-    except (TypeError, ValueError):
-        raise ValueError(f"layers must be (speed, direction, fraction) triples, got {layers!r}") from None
-    if not rows or any(len(r) != 3 for r in rows):
-        raise ValueError(f"layers must be a non-empty sequence of (speed, direction, fraction), got {layers!r}")
-    if any(not (math.isfinite(s) and s >= 0 and math.isfinite(d) and math.isfinite(f) and f >= 0)
-           for s, d, f in rows):
-        raise ValueError(f"layers need finite speeds >= 0, directions and fractions >= 0, got {layers!r}")
-    return tuple(zip(*rows))
-
-
 MODELS: dict[str, type[TurbulenceModel]] = {"ar1": AR1Model, "frozen_flow": FrozenFlowModel}
 
 
-def build_model(kind: str, geometry: Geometry, prior: TurbulencePrior, a: float, horizon: int, device, dtype,
-                method: str = "auto") -> TurbulenceModel:
-    """The model ``kind`` (``ar1`` | ``frozen_flow``) for ``prior`` on ``geometry``."""
-    if kind not in MODELS:
-        raise ValueError(f"kind must be one of {', '.join(MODELS)}, got {kind!r}")
-    return MODELS[kind](geometry, prior, a, horizon, device, dtype, method)
+def build_model(driving_noise: str, geometry: Geometry, prior: TurbulencePrior, ar1: float, horizon: int, device,
+                dtype, sampler: str = "auto") -> TurbulenceModel:
+    """The model ``driving_noise`` (``ar1`` | ``frozen_flow``) for ``prior`` on ``geometry``."""
+    if driving_noise not in MODELS:
+        raise ArgumentError("driving_noise", f"must be one of {', '.join(MODELS)}, got {driving_noise!r}")
+    return MODELS[driving_noise](geometry, prior, ar1, horizon, device, dtype, sampler)
 
 
-__all__ = ["TurbulencePrior", "ModelState", "TurbulenceModel", "AR1Model", "FrozenFlowModel", "build_model",
+__all__ = ["ModelState", "TurbulenceModel", "AR1Model", "FrozenFlowModel", "build_model",
            "von_karman_fn", "frozen_flow_increment_fn", "DRIVING_NOISE"]

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from scipy.fft import next_fast_len
 
-from .geometry import Geometry
+from ..geometry import Geometry
 
 CovarianceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 SAMPLER_METHODS = ("auto", "fft", "cholesky")
