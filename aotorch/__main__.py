@@ -1,4 +1,5 @@
-"""``python -m aotorch``: the Hydra app (configs under conf/, schemas in aotorch/config.py)."""
+"""``python -m aotorch``: the Hydra app (configs under conf/, found as aotorch.config.CONF_DIR; schemas in
+aotorch/config.py)."""
 from __future__ import annotations
 
 import contextlib
@@ -18,7 +19,7 @@ from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from .callbacks import FAILED
-from .config import BURN_IN, explain, parse_config
+from .config import BURN_IN, CONF_DIR, explain, parse_config
 from .controllers.base import DivergenceError
 from .linalg import RiccatiError
 from .loop import RunInterrupted
@@ -109,7 +110,7 @@ def core_slots(sweep_dir: str, threads: int):
             f.close()
 
 
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+@hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     hydra_cfg = HydraConfig.get()
     run_dir = hydra_cfg.runtime.output_dir

@@ -10,10 +10,10 @@ cross-group constraint. Every error a user can make is a :class:`ConfigError` wh
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import importlib.util
 import os
 import re
-import sys
 from dataclasses import dataclass, field
 from typing import Any, List, Mapping, Optional
 
@@ -31,15 +31,21 @@ from .system import DM_FITS
 from .turbulence_model import DRIVING_NOISE, TurbulencePrior
 from .wfs import WFS_MODELS
 
-# aotorch's Hydra plugin (hydra/sweeper=aotorch_grid) is a portion of Hydra's ``hydra_plugins`` namespace package
-# that lives inside the package (aotorch/plugins/hydra_plugins/aotorch_grid_sweeper); Hydra finds its plugins by
-# scanning that namespace, so the folder holding it joins sys.path (last) before Hydra first looks.
-_PLUGINS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "plugins")
-if _PLUGINS not in sys.path:
-    sys.path.append(_PLUGINS)
-
 BURN_IN = 200          # frames of the default burn-in (sim.burn_in null) of runs longer than that
-CONF_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
+
+
+def _conf_dir() -> str:
+    """The Hydra config folder, the one place the app, :func:`compose` and the tests find it: the top-level conf/
+    of the source checkout that holds this aotorch package (run from the checkout, or ``pip install -e .``), else
+    the copy a non-editable install ships as the package data ``aotorch/conf`` (pyproject.toml maps conf/ there)."""
+    checkout = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if os.path.isfile(os.path.join(checkout, "pyproject.toml")) and \
+            os.path.isfile(os.path.join(checkout, "conf", "config.yaml")):
+        return os.path.join(checkout, "conf")
+    return str(importlib.resources.files("aotorch") / "conf")
+
+
+CONF_DIR = _conf_dir()
 
 
 @dataclass

@@ -11,7 +11,7 @@ import pytest
 from conftest import REPO, load_run
 from omegaconf import OmegaConf
 
-from aotorch.config import RunConfig, compose, law_config, parse_config
+from aotorch.config import CONF_DIR, RunConfig, compose, law_config, parse_config
 from aotorch.controllers import CONTROLLERS
 from aotorch.run import build_run, build_system
 from aotorch.schema import ConfigError
@@ -38,18 +38,18 @@ def test_yaml_presets_declare_no_field_of_their_own():
     """conf/ only sets values of schema fields: every key of every preset is a field of its group's schema."""
     groups = {f.name: f.default_factory for f in dataclasses.fields(RunConfig) if f.name != "controller"}
     for group, schema in groups.items():
-        folder = REPO / "conf" / group
+        folder = Path(CONF_DIR) / group
         for path in sorted(folder.glob("*.yaml")) if folder.exists() else []:
             keys = set(OmegaConf.load(path)) - {"defaults"}
             assert keys <= {f.name for f in dataclasses.fields(schema)}, (path, keys)
-    for path in sorted((REPO / "conf" / "controller").glob("*.yaml")):
+    for path in sorted((Path(CONF_DIR) / "controller").glob("*.yaml")):
         cfg = OmegaConf.load(path)
         assert list(cfg) == ["defaults"] and cfg.defaults[0] == f"{path.stem}_schema", path
 
 
 def test_every_registered_law_has_its_preset_and_composes():
     for name, law in CONTROLLERS.items():
-        assert (REPO / "conf" / "controller" / f"{name}.yaml").exists()
+        assert (Path(CONF_DIR) / "controller" / f"{name}.yaml").exists()
         run = load_run("/tmp", [f"controller={name}", *T4])
         assert isinstance(run.controller, law.schema) and run.controller.name == name
 

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, load_run
+from conftest import load_run
 from omegaconf import OmegaConf
 
 from aotorch.atmosphere import von_karman_covariance
-from aotorch.config import ConfigError
+from aotorch.config import CONF_DIR, ConfigError
 from aotorch.controllers import CONTROLLERS, build_controller
 from aotorch.controllers.base import DivergenceError
 from aotorch.geometry import build_geometry, decompose
@@ -39,7 +39,6 @@ from aotorch.run import build_run, build_system, build_turbulence_model
 from aotorch.samplers import CirculantSampler
 from aotorch.turbulence_model import von_karman_fn
 
-CONF_DIR = str(REPO / "conf")
 T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "telescope.pixels_per_subap=10",
       "telescope.transmission_threshold=0.5", "telescope.domains_per_side=2", "telescope.domain_margin=1",
       "telescope.domain_min_actuators=1"]

@@ -126,7 +126,7 @@ def test_slurm_example_extends_submitit_slurm():
 def grid_jobs(experiment, command_line=()):
     """The jobs the aotorch_grid sweeper of ``experiment`` makes of ``command_line``, each as a sorted tuple."""
     cfg = hydra_config([f"experiment={experiment}"]).hydra.sweeper
-    # imported after Hydra's first plugin scan, which re-executes hydra's core plugin modules (BasicSweeper)
+    # imported after Hydra's first plugin scan, which re-executes the modules of hydra_plugins (this one too)
     from hydra_plugins.aotorch_grid_sweeper.grid_sweeper import GridSweeper
 
     sweeper = GridSweeper(None, dict(cfg.params), [dict(g) for g in cfg.grids])
