@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import importlib
 
-from .atmosphere import FrozenFlowAtmosphere, von_karman_screens
+from .atmosphere import FrozenFlowAtmosphere
 from .controllers import CONTROLLERS, build_controller
 from .geometry import build_geometry, decompose
 from .linalg import SOLVERS, etkf_analysis, etkf_weights, solve_filter_dare
 from .schema import ConfigError
+from .screens import von_karman_screens
 from .turbulence import von_karman_covariance
 
 _LAZY = {"compose": "config", "parse_config": "config", "RunConfig": "config", "run_loop": "loop",

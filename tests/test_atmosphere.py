@@ -24,14 +24,8 @@ import scipy.integrate
 import scipy.special
 import torch
 
-from aotorch.atmosphere import (
-    FrozenFlowAtmosphere,
-    _extrusion_operators,
-    _screen_spectrum,
-    atmosphere_bytes,
-    fft_size,
-    von_karman_screens,
-)
+from aotorch.atmosphere import FrozenFlowAtmosphere, _extrusion_operators, atmosphere_bytes
+from aotorch.screens import _screen_spectrum, fft_size, von_karman_screens
 from aotorch.turbulence import (
     piston_removed_variance,
     von_karman_covariance,
