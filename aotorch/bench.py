@@ -1,21 +1,25 @@
-"""Device-agnostic benchmark of one control step of the ensemble laws, stage by stage, against the cost model.
+"""Device-agnostic benchmark of one control step of a law, stage by stage, against the cost model.
 
     python -m aotorch.bench --telescope 40m --members 197 --device cpu --dtype float32 --solver eigh
 
-For each law it builds the real system and controller (timing the build), feeds random slopes, and times
-``controller.step`` (warm-up, then ``--repeats`` timed steps, each synchronised on CUDA, interleaved with as many
-timings of the batched analysis alone so that both medians see the same machine) as a whole and stage by
-stage (POL slopes, Fried model on the ensemble, gather to domains, Gram, square root, transform, scatter, piston
-fit, driving-noise draw, forecast, command fit), the simulated frame around it (atmosphere, DM, WFS) and the
-batched analysis alone. Next to it: the machine's batched-GEMM rate on the Gram's shapes, the cost-model floor of
-the analysis at that rate (:func:`aotorch.linalg.analysis_flops`), and the same analysis as a Python loop over
-domains in torch and in numpy / scipy (what a user would otherwise write), with the speed-ups. Medians of the
-timed repeats (stage times: means over the staged steps); ratios are within one run. Results print as markdown
-tables and, with ``--json``, to a file.
+For each law that names its stages (:meth:`aotorch.controllers.base.Controller.stages`: the ensemble laws) it
+builds the real system and controller (timing the build), feeds random slopes, and times ``controller.step``
+(warm-up, then ``--repeats`` timed steps, each synchronised on CUDA, interleaved with as many timings of the
+batched analysis alone so that both medians see the same machine) as a whole and stage by stage (the ensemble
+laws: POL slopes, Fried model on the ensemble, gather to domains, Gram, square root, transform, scatter, piston
+fit, driving-noise draw, forecast, command fit; the law's timers wrap its stage methods from outside,
+:meth:`~aotorch.controllers.base.Controller.timed`), the simulated frame around it (atmosphere, DM, WFS) and the
+batched analysis alone (:meth:`~aotorch.controllers.base.Controller.update`). Next to it, from the law's own
+:meth:`~aotorch.controllers.base.Controller.local_problem`: the machine's batched-GEMM rate on the Gram's shapes,
+the cost-model floor of the analysis at that rate (:func:`aotorch.linalg.analysis_flops`), and the same analysis
+as a Python loop over domains in torch and in numpy / scipy (what a user would otherwise write), with the
+speed-ups. Medians of the timed repeats (stage times: means over the staged steps); ratios are within one run.
+Results print as markdown tables and, with ``--json``, to a file.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import resource
@@ -27,9 +31,11 @@ from datetime import date
 import numpy as np
 import scipy.linalg
 import torch
+from omegaconf import OmegaConf
 
 from .cache import write_json_atomic
 from .config import compose, parse_config
+from .controllers import CONTROLLERS
 from .linalg import (
     SOLVERS,
     analysis_flops,
@@ -47,18 +53,29 @@ from .schema import ConfigError
 from .timing import Stages, sync
 
 TELESCOPES = ("8m", "16m", "40m")
-LAWS = ("etkf", "letkf")
+
+
+def timed_laws() -> list[str]:
+    """The registered laws that name their stages (the ones the bench times), in the registry's order."""
+    return [name for name, law in CONTROLLERS.items() if law.cls.stages()]
+
+
+def _fields(law: str) -> set[str]:
+    return {f.name for f in dataclasses.fields(CONTROLLERS[law].schema)}
 
 
 def _config(telescope: str, law: str, members: int, device: str, dtype: str, solver: str,
-            domains_per_side: int | None = None):
-    """The app's own config (conf/) for this law, with divergence checks off (random slopes are not turbulence);
-    ``domains_per_side`` (LETKF) None: the telescope's."""
-    partition = [f"controller.domains_per_side={domains_per_side}"] if domains_per_side else []
-    return compose([f"telescope={telescope}", f"controller={law}", f"controller.members={members}",
-                    f"controller.solver={solver}", "controller.divergence_ratio=1e30", "controller.collapse_ratio=0",
-                    f"sim.device={device}", f"sim.dtype={dtype}", "sim.steps=2", "sim.burn_in=0",
-                    "sim.progress=false", *partition])
+            domains_per_side: int | None = None) -> dict:
+    """The app's own config (conf/) with the law's schema, each bench setting applied where the schema declares
+    its field: ``members``, ``solver``, divergence checks off (random slopes are not turbulence) and
+    ``domains_per_side`` (None: the telescope's)."""
+    settings = {"members": members, "solver": solver, "divergence_ratio": 1e30, "collapse_ratio": 0,
+                "domains_per_side": domains_per_side}
+    cfg = OmegaConf.to_container(compose([f"telescope={telescope}", f"sim.device={device}", f"sim.dtype={dtype}",
+                                          "sim.steps=2", "sim.burn_in=0", "sim.progress=false"]), resolve=False)
+    fields = _fields(law)
+    cfg["controller"] = {"name": law, **{k: v for k, v in settings.items() if k in fields and v is not None}}
+    return cfg
 
 
 def _time(fn, device: torch.device, warmup: int, repeats: int) -> list[float]:
@@ -83,7 +100,7 @@ def gemm_gflops(B: int, p: int, m: int, device, dtype, warmup: int = 2, repeats:
     return 2.0 * B * p * m * m / ms / 1e6
 
 
-def numpy_etkf(Xf: np.ndarray, HXf: np.ndarray, y: np.ndarray, r_inv: np.ndarray, rho: float) -> np.ndarray:
+def numpy_analysis(Xf: np.ndarray, HXf: np.ndarray, y: np.ndarray, r_inv: np.ndarray, rho: float) -> np.ndarray:
     """One domain's ETKF analysis in numpy / scipy (Hunt et al. 2007), the reference a user would write."""
     m = Xf.shape[1]
     ym = HXf.mean(axis=1)
@@ -97,13 +114,6 @@ def numpy_etkf(Xf: np.ndarray, HXf: np.ndarray, y: np.ndarray, r_inv: np.ndarray
     return xm + (Xf - xm) @ (w[:, None] + W)
 
 
-def _domain_sizes(ctrl) -> tuple[list[int], list[int]]:
-    """Per domain: rows of the observed block (its actuators) and observations (2 x its subapertures)."""
-    rows = [len(a) for d in ctrl.decs for a in d.actuators]
-    obs = [2 * len(s) for d in ctrl.decs for s in d.subaps]
-    return rows, obs
-
-
 def _frame(system, u: torch.Tensor):
     """What the loop does per frame around the law: turbulence, DM, residual variance, WFS slopes."""
     plant = system.plant
@@ -113,7 +123,8 @@ def _frame(system, u: torch.Tensor):
 
 def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, solver: str, warmup: int,
               repeats: int, loops: bool, domains_per_side: int | None = None) -> dict:
-    """One row: build, step, stages, analysis, loops over domains, GEMM rate and floor."""
+    """One row: build, step, stages and, for a law with a local problem, the analysis, its kernels, the loops over
+    domains, the GEMM rate and the floor (None for a law without one)."""
     t0 = time.perf_counter()
     built = build_run(parse_config(_config(telescope, law, members, device, dtype, solver, domains_per_side)))
     build_s = time.perf_counter() - t0
@@ -124,80 +135,92 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     y = torch.randn(g.n_slopes, generator=gen, device=dev, dtype=plant.dtype)
     for _ in range(warmup):
         ctrl.step(y)
-    f, n = ctrl.forecast, g.n_actuators
-    HX = plant.fried.apply(f.X[n:])
-
-    def analysis():
-        ctrl.transform(f.X[n:], HX, y, f.a)
-
+    problem = ctrl.local_problem(y)
     # steps and analyses interleaved, so that both medians see the same machine (its speed drifts by up to 1.5x)
     step_ms, analysis_ms = [], []
     for _ in range(repeats):
         step_ms += _time(lambda: ctrl.step(y), dev, 0, 1)
-        analysis_ms += _time(analysis, dev, 1 if not analysis_ms else 0, 1)
-    analysis_ms = statistics.median(analysis_ms)
+        if problem is not None:
+            analysis_ms += _time(lambda: ctrl.update(y), dev, 1 if not analysis_ms else 0, 1)
     frame_ms = _time(lambda: _frame(system, ctrl.zeros_command()), dev, warmup, repeats)
     stages = Stages(dev)
-    ctrl.stage = stages
-    _time(lambda: ctrl.step(y), dev, 0, repeats)
-    del ctrl.stage
-    stages_ms = stages.per_step(repeats)
-    stages_ms["simulate frame"] = statistics.median(frame_ms)
-    if law == "letkf":
-        B, n_rows, p_rows = ctrl.n_domains, ctrl.n_max // 2, ctrl.p_max
-        gather, _, _ = ctrl._layout[n]
-        Xl, HXl, yl, r_inv = f.X[n:][gather], HX[ctrl.obs_gather], y[ctrl.obs_gather], ctrl.r_inv_local
-    else:
-        B, n_rows, p_rows = 1, n, g.n_slopes
-        Xl, HXl, yl, r_inv = f.X[n:][None], HX[None], y[None], ctrl.r_inv[None]
-    prior = (members - 1) / ctrl.cfg.inflation
-    A, Cd = ensemble_gram(HXl, yl, r_inv, prior)
-    workers = ctrl.eigh_workers(A.shape[:-2].numel())      # the square root on the law's own path
-    w, W = square_root(A, Cd, prior, solver=solver, workers=workers)
-    kernels = {"gram": lambda: ensemble_gram(HXl, yl, r_inv, prior),
-               "sqrt": lambda: square_root(A, Cd, prior, solver=solver, workers=workers),
-               "transform": lambda: apply_transform(Xl, w, W)}
-    kernel_ms = {k: statistics.median(_time(fn, dev, warmup, repeats)) for k, fn in kernels.items()}
-    rate = gemm_gflops(B, p_rows, members, dev, plant.dtype)
-    # Newton-Schulz: the iterations this batch takes (the slowest entry sets them: the batch runs its GEMMs)
-    iterations = int(newton_schulz_root(A, prior)[1].max()) if solver == "newton_schulz" else 0
-    flops = analysis_flops(B, n_rows, p_rows, members, solver, iterations=iterations)
-    row = {"telescope": telescope, "law": law, "members": members, "device": str(dev), "dtype": dtype,
-           "solver": solver, "threads": torch.get_num_threads(), "workers": get_workers(), "domains": B,
-           "n_rows": n_rows, "p_rows": p_rows,
-           "domains_per_side": ctrl.cfg.domains_per_side if law == "letkf" else None,
-           "build_s": build_s, "step_ms": statistics.median(step_ms), "analysis_ms": analysis_ms,
-           "kernels_ms": kernel_ms, "stages_ms": stages_ms, "analysis_gflop": flops / 1e9,
-           "gflops": flops / 1e6 / sum(kernel_ms.values()), "gemm_gflops": rate, "floor_ms": flops / 1e6 / rate,
-           "step_hz": 1e3 / statistics.median(step_ms), "repeats": repeats,
-           "iterations": iterations if solver == "newton_schulz" else None}
-    if loops:
-        row.update(_domain_loops(ctrl, law, Xl, HXl, yl, r_inv, dev, max(1, min(repeats, 3))))
+    with ctrl.timed(stages):
+        _time(lambda: ctrl.step(y), dev, 0, repeats)
+    per_step = stages.per_step(repeats)
+    stages_ms = {"simulate frame": statistics.median(frame_ms),
+                 **{name: per_step[name] for name in ctrl.stages() if name in per_step}}
+    row = {"telescope": telescope, "law": law, "members": getattr(ctrl.cfg, "members", None), "device": str(dev),
+           "dtype": dtype, "solver": getattr(ctrl.cfg, "solver", None), "threads": torch.get_num_threads(),
+           "workers": get_workers(), "domains_per_side": getattr(ctrl.cfg, "domains_per_side", None),
+           "build_s": build_s, "step_ms": statistics.median(step_ms), "stages_ms": stages_ms,
+           "step_hz": 1e3 / statistics.median(step_ms), "repeats": repeats}
+    row.update(_analysis(ctrl, problem, statistics.median(analysis_ms) if analysis_ms else None, dev, warmup,
+                         repeats))
+    if loops and problem is not None:
+        row.update(_domain_loops(problem, dev, max(1, min(repeats, 3))))
     row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return row
 
 
-def _domain_loops(ctrl, law, Xl, HXl, yl, r_inv, dev, repeats) -> dict:
+def _analysis(ctrl, problem, analysis_ms: float | None, dev, warmup: int, repeats: int) -> dict:
+    """The analysis of the law's :meth:`local_problem`: its kernels (Gram, square root, transform) on the law's own
+    path, the GEMM rate on the Gram's shapes, the cost model and its floor; None where the law has none."""
+    keys = ("domains", "n_rows", "p_rows", "analysis_ms", "kernels_ms", "analysis_gflop", "gflops", "gemm_gflops",
+            "floor_ms", "iterations")
+    if problem is None:
+        return dict.fromkeys(keys)
+    B, n_rows, p_rows, members = problem.batch, problem.X.shape[-2], problem.HX.shape[-2], problem.HX.shape[-1]
+    solver = ctrl.cfg.solver
+    prior = (members - 1) / problem.inflation
+    A, Cd = ensemble_gram(problem.HX, problem.y, problem.r_inv, prior)
+    workers = ctrl.eigh_workers(A.shape[:-2].numel())      # the square root on the law's own path
+    w, W = square_root(A, Cd, prior, solver=solver, workers=workers)
+    kernels = {"gram": lambda: ensemble_gram(problem.HX, problem.y, problem.r_inv, prior),
+               "sqrt": lambda: square_root(A, Cd, prior, solver=solver, workers=workers),
+               "transform": lambda: apply_transform(problem.X, w, W)}
+    kernel_ms = {k: statistics.median(_time(fn, dev, warmup, repeats)) for k, fn in kernels.items()}
+    rate = gemm_gflops(B, p_rows, members, dev, problem.HX.dtype)
+    # Newton-Schulz: the iterations this batch takes (the slowest entry sets them: the batch runs its GEMMs)
+    iterations = int(newton_schulz_root(A, prior)[1].max()) if solver == "newton_schulz" else 0
+    flops = analysis_flops(B, n_rows, p_rows, members, solver, iterations=iterations)
+    return {"domains": B, "n_rows": n_rows, "p_rows": p_rows, "analysis_ms": analysis_ms, "kernels_ms": kernel_ms,
+            "analysis_gflop": flops / 1e9, "gflops": flops / 1e6 / sum(kernel_ms.values()), "gemm_gflops": rate,
+            "floor_ms": flops / 1e6 / rate, "iterations": iterations if solver == "newton_schulz" else None}
+
+
+def _domain_loops(problem, dev, repeats) -> dict:
     """The batched analysis again as a Python loop over the unpadded domains: torch, then numpy / scipy."""
-    rows, obs = _domain_sizes(ctrl) if law == "letkf" else ([Xl.shape[1]], [HXl.shape[1]])
-    rho = ctrl.cfg.inflation
+    b = problem.batched()
+    sizes, rho = list(zip(b.rows, b.obs)), b.inflation
 
     def torch_loop():
-        return [etkf_analysis(Xl[b, :r], HXl[b, :q], yl[b, :q], r_inv[b, :q], rho, validate=False)
-                for b, (r, q) in enumerate(zip(rows, obs))]
+        return [etkf_analysis(b.X[i, :r], b.HX[i, :q], b.y[i, :q], b.r_inv[i, :q], rho, validate=False)
+                for i, (r, q) in enumerate(sizes)]
 
-    Xn, HXn, yn, rn = (t.detach().cpu().double().numpy() for t in (Xl, HXl, yl, r_inv))
+    Xn, HXn, yn, rn = (t.detach().cpu().double().numpy() for t in (b.X, b.HX, b.y, b.r_inv))
 
     def numpy_loop():
-        return [numpy_etkf(Xn[b, :r], HXn[b, :q], yn[b, :q], rn[b, :q], rho) for b, (r, q) in enumerate(zip(rows,
-                                                                                                            obs))]
+        return [numpy_analysis(Xn[i, :r], HXn[i, :q], yn[i, :q], rn[i, :q], rho) for i, (r, q) in enumerate(sizes)]
 
     return {"loop_torch_ms": statistics.median(_time(torch_loop, dev, 1, repeats)),
             "loop_numpy_ms": statistics.median(_time(numpy_loop, torch.device("cpu"), 1, repeats))}
 
 
-STAGES = ("simulate frame", "pol", "fried", "gather", "gram", "sqrt", "transform", "scatter", "piston", "draw",
-          "forecast", "fit")
+def stage_columns(rows: list[dict]) -> list[str]:
+    """The stages of every row, each after the stage it follows in its row's order (so that one law's extra
+    stages sit between the shared ones)."""
+    out: list[str] = []
+    for r in rows:
+        prev = None
+        for name in r["stages_ms"]:
+            if name not in out:
+                out.insert(out.index(prev) + 1 if prev is not None else 0, name)
+            prev = name
+    return out
+
+
+def _fmt(value, spec: str) -> str:
+    return "" if value is None else format(value, spec)
 
 
 def report(rows: list[dict]) -> str:
@@ -211,17 +234,19 @@ def report(rows: list[dict]) -> str:
              " speed-up vs numpy | peak RSS MB |",
              "|" + "---|" * 18]
     for r in rows:
-        outside = r["step_ms"] - r["analysis_ms"]
-        loops = (f"{r['loop_torch_ms']:.1f} | {r['loop_numpy_ms']:.1f} | {r['loop_numpy_ms'] / r['analysis_ms']:.1f}"
+        analysis = r["analysis_ms"]
+        ratios = (" | ".join([f"{(r['step_ms'] - analysis) / analysis:.2f}", f"{r['analysis_gflop']:.2f}",
+                              f"{r['gemm_gflops']:.0f}", f"{r['floor_ms']:.1f}", f"{analysis / r['floor_ms']:.2f}"])
+                  if analysis is not None else " | | | | ")
+        loops = (f"{r['loop_torch_ms']:.1f} | {r['loop_numpy_ms']:.1f} | {r['loop_numpy_ms'] / analysis:.1f}"
                  if "loop_numpy_ms" in r else " | | ")
-        lines.append(f"| {r['telescope']} | {r['law']} | {r['domains']} | {r['n_rows']} | {r['p_rows']} | "
-                     f"{r['members']} | {r['build_s']:.2f} | {r['step_ms']:.1f} | {r['analysis_ms']:.1f} | "
-                     f"{outside / r['analysis_ms']:.2f} | {r['analysis_gflop']:.2f} | {r['gemm_gflops']:.0f} | "
-                     f"{r['floor_ms']:.1f} | {r['analysis_ms'] / r['floor_ms']:.2f} | {loops} | "
-                     f"{r['peak_rss_mb']:.0f} |")
-    lines += ["", "| telescope | law | " + " | ".join(STAGES) + " |", "|" + "---|" * (len(STAGES) + 2)]
+        lines.append(f"| {r['telescope']} | {r['law']} | {_fmt(r['domains'], '')} | {_fmt(r['n_rows'], '')} | "
+                     f"{_fmt(r['p_rows'], '')} | {_fmt(r['members'], '')} | {r['build_s']:.2f} | {r['step_ms']:.1f} | "
+                     f"{_fmt(analysis, '.1f')} | {ratios} | {loops} | {r['peak_rss_mb']:.0f} |")
+    columns = stage_columns(rows)
+    lines += ["", "| telescope | law | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2)]
     for r in rows:
-        cells = [f"{r['stages_ms'][s]:.2f}" if s in r["stages_ms"] else "" for s in STAGES]
+        cells = [f"{r['stages_ms'][s]:.2f}" if s in r["stages_ms"] else "" for s in columns]
         lines.append(f"| {r['telescope']} | {r['law']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -230,7 +255,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m aotorch.bench", description=__doc__.split("\n")[0],
                                  epilog="Time on a quiet machine: other processes slow 2-thread runs 5-45x.")
     ap.add_argument("--telescope", default="16m", help=f"comma list of {', '.join(TELESCOPES)} (default 16m)")
-    ap.add_argument("--laws", default="etkf,letkf", help="comma list of etkf, letkf; the first row is the baseline")
+    timed = timed_laws()
+    ap.add_argument("--laws", default=",".join(timed), help=f"comma list of {', '.join(timed)} (the laws with "
+                    f"stages; default all); the first row is the baseline")
     ap.add_argument("--members", type=int, default=197, help="ensemble size m (default 197, the paper's)")
     ap.add_argument("--solver", default="eigh", help=f"square root: {', '.join(SOLVERS)} (default eigh)")
     ap.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
@@ -250,8 +277,8 @@ def main(argv=None) -> int:
     try:
         if not telescopes or any(t not in TELESCOPES for t in telescopes):
             raise ConfigError(f"--telescope: must list {', '.join(TELESCOPES)}, got {args.telescope!r}")
-        if not laws or any(law not in LAWS for law in laws):
-            raise ConfigError(f"--laws: must list etkf and/or letkf, got {args.laws!r}")
+        if not laws or any(law not in timed for law in laws):
+            raise ConfigError(f"--laws: must list laws with stages ({', '.join(timed)}), got {args.laws!r}")
         if args.solver not in SOLVERS:
             raise ConfigError(f"--solver: must be one of {', '.join(SOLVERS)}, got {args.solver!r}")
         if args.members < 2 or args.repeats < 1 or args.warmup < 0 or any(
@@ -264,12 +291,14 @@ def main(argv=None) -> int:
         if args.threads:
             torch.set_num_threads(args.threads)
         set_workers(args.workers or default_threads())
-        configs = len(telescopes) * sum(len(partitions) if law == "letkf" else 1 for law in laws)
+        # the --domains-per-side sweep applies to the laws that have the field
+        sweeps = {law: partitions if "domains_per_side" in _fields(law) else [None] for law in laws}
+        configs = len(telescopes) * sum(len(sweep) for sweep in sweeps.values())
         print(f"aotorch.bench: building and timing {configs} configurations", file=sys.stderr, flush=True)
         rows = []
         for t in telescopes:
             for law in laws:
-                for d in partitions if law == "letkf" else [None]:
+                for d in sweeps[law]:
                     rows.append(bench_law(t, law, args.members, args.device, args.dtype, args.solver, args.warmup,
                                           args.repeats, not args.no_loops, d))
                     print(f"aotorch.bench: {t} {law} {d or ''} done", file=sys.stderr, flush=True)

@@ -167,8 +167,8 @@ LABEL_NAMES = {"noise_variance": "noise", "driving_noise": "model"}
 
 
 def curve_labels(keys: Sequence[tuple], names: Sequence[str]) -> list[str]:
-    """Labels naming the law and what else differs between the curves where they have it ('etkf, noise 0.1',
-    'letkf, piston none')."""
+    """Labels naming the law and what else differs between the curves where they have it ('<law>, noise 0.1',
+    '<law>, piston none')."""
     law = names.index("controller")
     varying = [i for i in range(len(names)) if i != law and len({k[i] for k in keys if k[i] is not None}) > 1]
     return [", ".join([str(k[law])] + [f"{LABEL_NAMES.get(names[i], names[i])} {k[i]}" for i in varying
@@ -190,7 +190,7 @@ def _mark_failed(ax, failed: Sequence[Mapping], colours: Mapping[tuple, str]) ->
     ax.plot([], [], "x", color="0.3", markersize=8, markeredgewidth=2, label=FAILED_LABEL)    # one legend entry
 
 
-def loss_figure(rows: Sequence[Mapping], reference: str = "kf", failed: Sequence[Mapping] = ()):
+def loss_figure(rows: Sequence[Mapping], reference: str, failed: Sequence[Mapping] = ()):
     """Figures 2 and 3: loss 100 (E_ref - E) / E_ref in % versus members (log axis), one curve per law / noise
     (CURVE_KEYS), the mean over seeds with their min-max as error bars; ``failed`` (CURVE_KEYS and members of the
     jobs without summary.json) marked by an 'x' at the top. None when no row has members and a loss."""

@@ -1,15 +1,15 @@
 """Memory estimates of everything that scales with user input, checked before anything is allocated.
 
 Each estimate is in bytes, from the sizes alone (no allocation): the geometry (the illuminated-fraction grid of
-32 x 32 samples per subaperture), the atmosphere (:func:`aotorch.atmosphere.atmosphere_bytes`), the dense
-interaction matrix and reconstructor of the integrator, the KF (Riccati doubling iterates and the gain), the
-minimum-variance DM fit, the ensembles ([n, m] blocks, local LETKF batches, Gram matrices, sampler draws) and what
-grows with the run length (the per-frame series, the profiler's history).
+32 x 32 samples per subaperture), the atmosphere (:func:`aotorch.atmosphere.atmosphere_bytes`), the
+minimum-variance DM fit of the laws on the turbulence model, what grows with the run length (the per-frame series,
+the profiler's history) and the control law's own (:meth:`aotorch.controllers.base.Controller.memory_bytes`).
 The counts of valid actuators and slopes are bounded from the pupil area (pi/4 of the grid), so huge sizes are
 refused before even the geometry is built.
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -60,35 +60,9 @@ def plant_bytes(s: Sizes, element: int) -> int:
     return element * (12 * s.n_pix ** 2 + 4 * s.n_pix * s.n_subaps)
 
 
-def integrator_bytes(s: Sizes, element: int) -> int:
-    """M_int [p, n_act] built in chunks, M^T M and its factor [n_act^2], the reconstructor [n_act, p]."""
-    return element * (3 * s.p * s.n_act + 3 * s.n_act ** 2)
-
-
-def kf_bytes(s: Sizes) -> int:
-    """Dense D [p, n_act], Q, the doubling iterates (A_k, G_k, H_k, the [n, 2n] solve and products: ~10 n^2),
-    the innovation covariance [p, p] and the gain [2 n_act, p] (float64)."""
-    return 8 * (2 * s.p * s.n_act + 10 * s.n_act ** 2 + s.p ** 2 + 3 * s.p * s.n_act)
-
-
 def minimum_variance_fit_bytes(s: Sizes, chunk: int = 8192) -> int:
     """Gram and cross products [n_act^2], Sigma_aa, the [chunk, n_act] blocks (float64)."""
     return 8 * (4 * s.n_act ** 2 + 3 * chunk * s.n_act)
-
-
-def ensemble_bytes(s: Sizes, members: int, element: int, *, local: tuple[int, int, int] | None = None,
-                   torus: int | None = None) -> int:
-    """X [2 n_act, m] and its forecast, HX [p, m], the driving noise [n_act, m], the analysis temporaries; with
-    ``local`` = (B, n_max, p_max) the padded LETKF batches [B, n_max, m], [B, p_max, m] and the Gram and
-    eigenvectors [B, m, m]; a Cholesky sampler's factor [n_act^2] or, with ``torus`` T, the FFT draws
-    [m, T, T] (complex, twice)."""
-    m = members
-    total = element * (8 * s.n_act * m + 3 * s.p * m + 4 * m * m)
-    if local is not None:
-        B, n_max, p_max = local
-        total += element * B * (3 * n_max * m + 3 * p_max * m + 4 * m * m)
-    total += 16 * 2 * m * torus ** 2 if torus else 8 * s.n_act ** 2
-    return total
 
 
 def series_bytes(steps: int, element: int, log_interval: int, estimates: int) -> int:
@@ -112,27 +86,12 @@ def run_estimate(run) -> list[tuple[str, str, int]]:
     estimates = sim.steps // run.profiler.interval + 1 if run.profiler.name == "estimated" else 0
     out.append(("sim.steps", f"the per-frame series of {sim.steps} frames",
                 series_bytes(sim.steps, element, sim.log_interval, estimates)))
-    name = run.controller.name
-    if name == "integrator":
-        out.append(("telescope.n_subaps", "the integrator's interaction matrix", integrator_bytes(s, element)))
-    if name == "kf":
-        out.append(("telescope.n_subaps", "the KF Riccati solve", kf_bytes(s)))
-    if name in ("kf", "etkf", "letkf") and run.dm.fit == "minimum_variance":
+    from .controllers import CONTROLLERS
+
+    law = CONTROLLERS[run.controller.name].cls
+    if law.needs_model and run.dm.fit == "minimum_variance":     # the laws on the turbulence model command by F
         out.append(("dm.fit", "the minimum-variance DM fit", minimum_variance_fit_bytes(s)))
-    if name in ("etkf", "letkf"):
-        c = run.controller
-        local = None
-        if name == "letkf":
-            side = math.ceil((t.n_subaps + 1) / c.domains_per_side) + 1        # + 1: merged edge slivers
-            n_max = 2 * side ** 2
-            p_max = 2 * (side + 1 + 2 * c.margin) ** 2
-            local = (c.partitions * c.domains_per_side ** 2, n_max, p_max)
-        fft = run.model.sampler == "fft" or (run.model.sampler == "auto" and s.n_act > 1000)
-        pitch = t.diameter / t.n_subaps
-        torus = max(2 * (t.n_subaps + 1), math.ceil(2.5 * run.atmosphere.L0 / pitch)) if fft else None
-        out.append(("controller.members", f"the ensemble of {c.members} members",
-                    ensemble_bytes(s, c.members, element, local=local, torus=torus)))
-    return out
+    return out + law.memory_bytes(run, s, element)
 
 
 def check_memory(run, limit_gb: float | None) -> None:
@@ -144,7 +103,6 @@ def check_memory(run, limit_gb: float | None) -> None:
     if total <= limit:
         return
     field, what, biggest = max(parts, key=lambda p: p[2])
-    value = {"sim.steps": run.sim.steps, "telescope.n_subaps": run.telescope.n_subaps, "dm.fit": run.dm.fit,
-             "controller.members": getattr(run.controller, "members", None)}[field]
+    value = functools.reduce(getattr, field.split("."), run)
     raise ConfigError(f"{field}: {value} needs about {total / GB:.3g} GB ({what}: {biggest / GB:.3g} GB), over "
                       f"sim.max_memory_gb = {limit / GB:.3g}")

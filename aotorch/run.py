@@ -20,7 +20,7 @@ from .config import ModelConfig, RunConfig, parse_config, plain
 from .controllers import CONTROLLERS, build_controller
 from .controllers.base import Controller
 from .dm import DeformableMirror
-from .geometry import Geometry, build_geometry, decompose
+from .geometry import Geometry, build_geometry
 from .linalg import get_workers, set_workers
 from .logger import RunLogger
 from .loop import run_loop
@@ -124,21 +124,17 @@ def build_run(run: RunConfig) -> Built:
 
 
 def draw_geometry(run: RunConfig, geometry: Geometry, run_dir: str) -> list[str]:
-    """Figure 1 of the run: <run_dir>/geometry.png and .svg (:func:`aotorch.figures.geometry_figure`), with
-    controller=letkf its partitions as the law builds them (``controller.partitions``: the shifted one too).
-    Returns the paths."""
+    """Figure 1 of the run: <run_dir>/geometry.png and .svg (:func:`aotorch.figures.geometry_figure`), with what the
+    law draws over the pupil (:meth:`aotorch.controllers.base.Controller.geometry_overlay`: the LETKF's partitions
+    as it builds them). Returns the paths."""
     from .figures import geometry_figure, save
 
     c, t = run.controller, run.telescope
+    overlay = CONTROLLERS[c.name].cls.geometry_overlay(c, geometry)
     title = (f"{t.name}: {t.n_subaps} x {t.n_subaps} subapertures ({geometry.n_valid_subaps} valid), "
-             f"{geometry.n_actuators} actuators")
-    decompositions = []
-    if c.name == "letkf":
-        decompositions = [decompose(geometry, c.domains_per_side, c.margin, c.min_actuators, shifted=bool(j))
-                          for j in range(c.partitions)]
-        title += f"; LETKF {c.domains_per_side} x {c.domains_per_side} blocks, {c.partitions} partition(s)"
+             f"{geometry.n_actuators} actuators" + (f"; {overlay.caption}" if overlay.caption else ""))
     os.makedirs(run_dir, exist_ok=True)
-    return save(geometry_figure(geometry, decompositions, c.margin if decompositions else 0, title),
+    return save(geometry_figure(geometry, overlay.decompositions, overlay.margin, title),
                 os.path.join(run_dir, "geometry"))
 
 

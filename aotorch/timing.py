@@ -13,13 +13,9 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def no_stages(name: str):
-    """The default stage marker of a law: times nothing and synchronises nothing."""
-    return contextlib.nullcontext()
-
-
 class Stages:
-    """A stage marker that accumulates ms per stage name: ``with stages("gram"): ...`` (set as ``law.stage``)."""
+    """A stage timer that accumulates ms per stage name: ``with stages("gram"): ...`` (a law's stage methods run in
+    it within ``with law.timed(stages):``, :meth:`aotorch.controllers.base.Controller.timed`)."""
 
     def __init__(self, device: torch.device):
         self.device = torch.device(device)

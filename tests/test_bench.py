@@ -20,7 +20,9 @@ def test_bench_rows_and_partitions(tmp_path, capsys):
     for r in rows:
         assert KEYS <= set(r), KEYS - set(r)
         assert r["threads"] == 1 and r["solver"] == "eigh" and r["analysis_ms"] > 0 and r["floor_ms"] > 0
-        assert {"gram", "sqrt", "transform", "draw", "fit"} <= set(r["stages_ms"])
+        assert {"simulate frame", "pol", "fried", "gram", "sqrt", "transform", "draw", "forecast", "fit"} <= set(
+            r["stages_ms"])
+        assert ({"gather", "scatter", "piston"} <= set(r["stages_ms"])) == (r["law"] == "letkf")   # its own stages
     etkf, two, three = rows
     assert etkf["domains"] == 1 and etkf["n_rows"] == 241          # the 8 m telescope's 241 actuators, one domain
     assert two["domains"] < three["domains"] <= 9 and two["n_rows"] > three["n_rows"]   # more domains, smaller

@@ -32,6 +32,7 @@ from aotorch.atmosphere import von_karman_covariance
 from aotorch.config import ConfigError
 from aotorch.controllers import CONTROLLERS, build_controller
 from aotorch.controllers.base import DivergenceError
+from aotorch.controllers.etkf import Forecast
 from aotorch.geometry import build_geometry, decompose
 from aotorch.linalg import etkf_analysis
 from aotorch.loop import run_loop
@@ -97,8 +98,18 @@ def make(configs, name, telescope=SYS_T4, seed=0, **over):
 
 
 def update(ctrl, rows, HX, y, a=0.98):
-    """The law's ensemble transform of ``rows`` (the analysed rows; the command-only offset is dropped)."""
-    return ctrl.transform(rows, HX, y, a)[0]
+    """The law's ensemble update (ETKF.update) of ``rows``, the rows it analyses (phi_{k-1} [n_act, m] with noise
+    localisation, x [2 n_act, m] without), with the slopes HX [p, m], as the forecast it analyses."""
+    n = ctrl.n_act
+    assert rows.shape[0] == (n if ctrl.cfg.noise_localisation else 2 * n)
+    X = torch.cat([torch.zeros_like(rows), rows]) if rows.shape[0] == n else rows
+    ctrl.forecast = Forecast(X, torch.zeros_like(X[:n]), a, HX)
+    return ctrl.update(y)
+
+
+def localised(blocks):
+    """The noise_localisation whose analysed rows are ``blocks`` actuator vectors (1: phi_{k-1}, 2: x)."""
+    return blocks == 1
 
 
 @contextlib.contextmanager
@@ -277,7 +288,7 @@ def test_single_domain_letkf_constructs(configs, piston):
     """domains_per_side = 1 is allowed by the config check (lo=1): the LETKF must then be the global ETKF.
     (With one domain G = D E = D 1 = 0, so there is no differential piston to remove: c must be 0.)"""
     letkf = make(configs, "letkf", **SINGLE, piston=piston)
-    assert letkf.dec.n_domains == 1
+    assert letkf.decs[0].n_domains == 1
     rows, HX, y = _random_inputs(letkf.plant, 8, 0, 1)
     out = update(letkf, rows, HX, y)
     ref = etkf_analysis(rows, HX, y, letkf.r_inv, letkf.cfg.inflation)
@@ -292,11 +303,12 @@ def _single_domain(configs, **over):
 
 @pytest.mark.parametrize("blocks", [2, 1])
 def test_single_domain_update_equals_etkf(configs, blocks):
-    letkf = _single_domain(configs, piston="none", inflation=1.07, model_noise=0.03)
-    etkf = make(configs, "etkf", inflation=1.07, model_noise=0.03)
+    kw = dict(inflation=1.07, model_noise=0.03, noise_localisation=localised(blocks))
+    letkf = _single_domain(configs, piston="none", **kw)
+    etkf = make(configs, "etkf", **kw)
     g = letkf.plant.geometry
-    assert np.array_equal(letkf.dec.subaps[0], np.arange(g.n_valid_subaps))       # the region is every subap
-    assert np.array_equal(letkf.dec.actuators[0], np.arange(g.n_actuators))
+    assert np.array_equal(letkf.decs[0].subaps[0], np.arange(g.n_valid_subaps))       # the region is every subap
+    assert np.array_equal(letkf.decs[0].actuators[0], np.arange(g.n_actuators))
     for seed in range(3):
         rows, HX, y = _random_inputs(letkf.plant, 16, seed, blocks)
         out_l, out_e = update(letkf, rows, HX, y), update(etkf, rows, HX, y)
@@ -327,7 +339,7 @@ def test_single_domain_filter_steps_equal_etkf(configs, localisation):
 def _domain_loop(controller, rows, HX, y, inflation, r_var, dec=None):
     """Per domain: its actuators (both blocks when rows has 2 n_act), its region's x and y slopes, the unpadded
     local etkf_analysis, written back to the domain's rows."""
-    dec = controller.dec if dec is None else dec
+    dec = controller.decs[0] if dec is None else dec
     n = controller.plant.geometry.n_actuators
     ns = controller.plant.geometry.n_valid_subaps
     blocks = rows.shape[0] // n
@@ -346,8 +358,8 @@ def _domain_loop(controller, rows, HX, y, inflation, r_var, dec=None):
 def test_batched_update_equals_domain_loop(configs, telescope, blocks, inflation):
     tel = SYS_T4 if telescope == "t4" else SYS_8M
     letkf = make(configs, "letkf", tel, piston="none", taper=None, inflation=inflation, model_noise=0.05,
-                 members=10)
-    assert letkf.dec.n_domains == {"t4": 4, "8m": 9}[telescope]
+                 members=10, noise_localisation=localised(blocks))
+    assert letkf.decs[0].n_domains == {"t4": 4, "8m": 9}[telescope]
     r_var = letkf.plant.noise_variance + 0.05
     for seed in range(2):
         rows, HX, y = _random_inputs(letkf.plant, 10, 10 + seed, blocks)
@@ -362,12 +374,13 @@ def test_batched_update_equals_domain_loop(configs, telescope, blocks, inflation
 def test_two_partitions_average_the_shifted_analyses(configs):
     """partitions = 2: every row is the mean of its analyses in the partition and in the half-domain-shifted one,
     all in one batch (the oracle loops over both decompositions)."""
-    letkf = make(configs, "letkf", SYS_8M, piston="none", taper=None, members=10, partitions=2)
-    assert len(letkf.decs) == 2 and letkf.n_domains == sum(d.n_domains for d in letkf.decs)
-    first = {tuple(a) for a in letkf.decs[0].actuators}
-    assert not any(tuple(a) in first for a in letkf.decs[1].actuators)      # the second partition really moved
-    r_var = letkf.plant.noise_variance
     for blocks in (2, 1):
+        letkf = make(configs, "letkf", SYS_8M, piston="none", taper=None, members=10, partitions=2,
+                     noise_localisation=localised(blocks))
+        assert len(letkf.decs) == 2 and letkf.n_domains == sum(d.n_domains for d in letkf.decs)
+        first = {tuple(a) for a in letkf.decs[0].actuators}
+        assert not any(tuple(a) in first for a in letkf.decs[1].actuators)      # the second partition really moved
+        r_var = letkf.plant.noise_variance
         rows, HX, y = _random_inputs(letkf.plant, 10, 3, blocks)
         ref = 0.5 * sum(_domain_loop(letkf, rows, HX, y, 1.0, r_var, dec) for dec in letkf.decs)
         torch.testing.assert_close(update(letkf, rows, HX, y), ref, rtol=0, atol=1e-10)
@@ -378,16 +391,17 @@ def test_taper(configs):
     the domain centre beyond the domain's half-width: weights in (0, 1], the same for x and y slopes, 0 on the
     padding, non-increasing with the distance from the centre, exactly 1 on the subapertures touching a full
     square domain and below 1 beyond; a huge taper changes nothing."""
-    plain = make(configs, "letkf", SYS_8M, piston="none", taper=None)
-    huge = make(configs, "letkf", SYS_8M, piston="none", taper=1e7)
-    tapered = make(configs, "letkf", SYS_8M, piston="none", taper=1.0)
+    kw = dict(piston="none", noise_localisation=False)
+    plain = make(configs, "letkf", SYS_8M, taper=None, **kw)
+    huge = make(configs, "letkf", SYS_8M, taper=1e7, **kw)
+    tapered = make(configs, "letkf", SYS_8M, taper=1.0, **kw)
     rows, HX, y = _random_inputs(plain.plant, 10, 3, 2)
     torch.testing.assert_close(update(huge, rows, HX, y), update(plain, rows, HX, y), rtol=0, atol=1e-10)
     assert float((update(tapered, rows, HX, y) - update(plain, rows, HX, y)).abs().max()) > 1e-3
     g = plain.plant.geometry
-    w = tapered.r_inv_local * tapered.r_var                                                # the weights
+    w = tapered.local_problem(y).r_inv * tapered.r_var                                     # the weights
     squares = 0
-    for b, (acts, subs) in enumerate(zip(tapered.dec.actuators, tapered.dec.subaps)):
+    for b, (acts, subs) in enumerate(zip(tapered.decs[0].actuators, tapered.decs[0].subaps)):
         q = len(subs)
         wb = w[b, :q]
         assert torch.equal(wb, w[b, q:2 * q])
@@ -424,11 +438,11 @@ def test_piston_least_squares_recovers_offsets(configs, telescope):
     letkf = make(configs, "letkf", tel, piston="remove", members=4)
     system = letkf.plant
     g = system.geometry
-    B = letkf.dec.n_domains
+    B = letkf.decs[0].n_domains
     assert B == {"8m": 9, "16m": 25}[telescope]
     # E is the domain indicator
     E = np.zeros((g.n_actuators, B))
-    E[np.arange(g.n_actuators), letkf.dec.domain_of_actuator] = 1.0
+    E[np.arange(g.n_actuators), letkf.decs[0].domain_of_actuator] = 1.0
     assert np.array_equal(letkf.E.numpy(), E)
     gen = torch.Generator().manual_seed(2)
     smooth = _smooth_phase(g)
@@ -449,9 +463,10 @@ def test_piston_removal_inside_update(configs, blocks, in_loop):
     """A zero-spread ensemble is left as it is by the analysis, so update() returns exactly the mean plus the
     piston correction: smooth + E c_true + E c = smooth (+ a global constant) in both blocks, or, with
     piston_in_loop = false, the ensemble untouched and the correction kept as offsets."""
-    letkf = make(configs, "letkf", SYS_8M, piston="remove", piston_in_loop=in_loop, members=6)
+    letkf = make(configs, "letkf", SYS_8M, piston="remove", piston_in_loop=in_loop, members=6,
+                 noise_localisation=localised(blocks))
     g = letkf.plant.geometry
-    n, B = g.n_actuators, letkf.dec.n_domains
+    n, B = g.n_actuators, letkf.decs[0].n_domains
     smooth = _smooth_phase(g)
     c_true = torch.linspace(-1.0, 1.0, B, dtype=F64)
     c_true = c_true[torch.randperm(B, generator=torch.Generator().manual_seed(0))]
@@ -459,7 +474,7 @@ def test_piston_removal_inside_update(configs, blocks, in_loop):
     rows = mean.repeat(blocks)[:, None].repeat(1, 6)
     HX = letkf.plant.fried.apply(rows[-n:])
     y = letkf.plant.fried.apply(smooth)
-    out, offset = letkf.transform(rows, HX, y, 0.9)
+    out = update(letkf, rows, HX, y, 0.9)
     if in_loop:
         for j in range(blocks):
             blk = out[j * n:(j + 1) * n]
@@ -467,7 +482,7 @@ def test_piston_removal_inside_update(configs, blocks, in_loop):
             assert float((d - d.mean()).abs().max()) < 1e-6 * float(c_true.abs().max())
     else:
         torch.testing.assert_close(out, rows, rtol=0, atol=1e-12)
-        shift = offset / (0.9 if blocks == 1 else 1.0)
+        shift = letkf.offset / (0.9 if blocks == 1 else 1.0)     # the command-only piston of phi_k^a
         d = shift + letkf.E @ c_true
         assert float((d - d.mean()).abs().max()) < 1e-6 * float(c_true.abs().max())
 
@@ -801,9 +816,10 @@ def test_zero_noise_and_zero_model_noise_is_a_config_error(configs, name):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("blocks", [2, 1])
 def test_letkf_update_cuda_equals_cpu(configs, blocks):
-    cpu = make(configs, "letkf", SYS_8M, piston="remove", members=24)
+    kw = dict(piston="remove", members=24, noise_localisation=localised(blocks))
+    cpu = make(configs, "letkf", SYS_8M, **kw)
     gpu_tel = SYS_8M + ("sim.device=cuda",)
-    gpu = make(configs, "letkf", gpu_tel, piston="remove", members=24)
+    gpu = make(configs, "letkf", gpu_tel, **kw)
     assert gpu.plant.device.type == "cuda"
     rows, HX, y = _random_inputs(cpu.plant, 24, 7, blocks)
     out_cpu = update(cpu, rows, HX, y)

@@ -1,18 +1,34 @@
-"""The controller interface shared by every control law."""
+"""The controller interface shared by every control law, and what tools ask of a law."""
 from __future__ import annotations
 
+import contextlib
+import functools
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable, ContextManager, NamedTuple, Sequence
 
 import torch
 
+from ..geometry import Decomposition, Geometry
 from ..schema import bounded
 from ..system import Plant
-from ..timing import no_stages
+
+if TYPE_CHECKING:
+    from ..memory import Sizes
+    from .etkf import LocalProblem
 
 
 class DivergenceError(RuntimeError):
     """A control law diverged (non-finite residual or ensemble, collapsed ensemble spread)."""
+
+
+class Overlay(NamedTuple):
+    """What figure 1 (:func:`aotorch.figures.geometry_figure`) draws of a law over the pupil: its estimation
+    domains (one decomposition per partition, none for a global law), the margin of their observation regions
+    in subapertures, and a caption added to the title ('' for none)."""
+
+    decompositions: Sequence[Decomposition] = ()
+    margin: int = 0
+    caption: str = ""
 
 
 class Controller:
@@ -24,12 +40,16 @@ class Controller:
     Subclasses implement :meth:`step`; they may override :meth:`reset`, :meth:`scalars` (device scalars the loop
     logs every ``sim.log_interval`` frames), :meth:`summary` (keys added to summary.json) and
     :meth:`turbulence_changed` (called by the loop when the turbulence parameters in force change).
+
+    What the tools need of a law is asked through methods with defaults here, never by reading its insides: its
+    memory estimate before anything is built (:meth:`memory_bytes`), what figure 1 draws of it
+    (:meth:`geometry_overlay`), its named stages for the bench's timers (:meth:`stages`, :meth:`timed`) and, for
+    an ensemble law, the inputs of its batched analysis (:meth:`local_problem`) and that analysis (:meth:`update`).
     """
 
     name = "base"
     needs_model = False
     divergence_hint = "check the law's settings"      # what to change when the loop diverges (DivergenceWatch)
-    stage = staticmethod(no_stages)                    # ``with self.stage(name)``: aotorch.timing.Stages times it
 
     def __init__(self, plant: Plant, cfg: Any, *, model=None, seed: int = 0):
         self.plant = plant
@@ -59,6 +79,62 @@ class Controller:
 
     def zeros_command(self) -> torch.Tensor:
         return torch.zeros(self.n_act, device=self.plant.device, dtype=self.plant.dtype)
+
+    # ------------------------------------------------------------------------------------ what tools ask of a law
+
+    @classmethod
+    def memory_bytes(cls, run, sizes: Sizes, element: int) -> list[tuple[str, str, int]]:
+        """(driving field, what, bytes) of each allocation of the law that scales with the input of the validated
+        run config ``run``, from the sizes alone (:class:`aotorch.memory.Sizes`, ``element`` bytes per number);
+        called before anything is built (:func:`aotorch.memory.run_estimate`). Default: none."""
+        return []
+
+    @classmethod
+    def geometry_overlay(cls, cfg: Any, geometry: Geometry) -> Overlay:
+        """What figure 1 draws of the law with config ``cfg`` on ``geometry`` (called without building the law:
+        ``sim.steps=0`` draws too). Default: nothing but the pupil."""
+        return Overlay()
+
+    @classmethod
+    def stages(cls) -> dict[str, tuple[str, ...]]:
+        """The named stages of a step, in the order of the cycle: {stage: names of the law's methods it is made
+        of}. Each method runs whole in one stage and no stage method calls another, so the stages' times add up.
+        Default: none (the bench times only laws that have stages)."""
+        return {}
+
+    @contextlib.contextmanager
+    def timed(self, timer: Callable[[str], ContextManager]):
+        """Within the block, every stage method (:meth:`stages`) of this law runs inside ``timer(stage)`` (e.g. an
+        :class:`aotorch.timing.Stages`): the methods are wrapped from outside, on this instance only, and
+        restored at the end; the mathematics is untouched."""
+        names = [(stage, name) for stage, methods in self.stages().items() for name in methods]
+        for stage, name in names:
+            setattr(self, name, _in_stage(timer, stage, getattr(self, name)))
+        try:
+            yield self
+        finally:
+            for _, name in names:
+                delattr(self, name)
+
+    def local_problem(self, y: torch.Tensor) -> LocalProblem | None:
+        """The batched local inputs (:class:`aotorch.controllers.etkf.LocalProblem`) of the law's next ensemble
+        analysis of the slopes y [p] from its current forecast, the very tensors :meth:`update` analyses.
+        Default: None (the law has no ensemble analysis)."""
+        return None
+
+    def update(self, y: torch.Tensor) -> torch.Tensor:
+        """The ensemble analysis of the slopes y [p] from the current forecast (the analysed rows), as the step
+        runs it; only a law with a :meth:`local_problem` has one."""
+        raise NotImplementedError(f"the {self.name} law has no ensemble analysis")
+
+
+def _in_stage(timer: Callable[[str], ContextManager], stage: str, method: Callable) -> Callable:
+    """``method`` run inside ``timer(stage)``."""
+    @functools.wraps(method)
+    def timed(*args, **kwargs):
+        with timer(stage):
+            return method(*args, **kwargs)
+    return timed
 
 
 class PseudoOpenLoop:

@@ -35,6 +35,12 @@ def regularised_reconstructor(m_int: torch.Tensor, alpha: float) -> torch.Tensor
     return rec - rec.mean(dim=0, keepdim=True)
 
 
+def integrator_bytes(s, element: int) -> int:
+    """M_int [p, n_act] built in chunks, M^T M and its factor [n_act^2], the reconstructor [n_act, p]; ``s``: the
+    :class:`aotorch.memory.Sizes` of the system."""
+    return element * (3 * s.p * s.n_act + 3 * s.n_act ** 2)
+
+
 def reconstructor(plant, alpha: float) -> torch.Tensor:
     """:func:`regularised_reconstructor` of the plant's M_int [n_act, p], in the plant's dtype: an offline result
     (40 m: 2.7e12 flop), cached under a fingerprint of the geometry, the DM coupling, the WFS
@@ -60,6 +66,10 @@ class Integrator(Controller):
         super().__init__(plant, cfg, **kwargs)
         self.rec = cfg.gain * reconstructor(plant, cfg.regularisation)
         self.reset()
+
+    @classmethod
+    def memory_bytes(cls, run, sizes, element):
+        return [("telescope.n_subaps", "the integrator's interaction matrix", integrator_bytes(sizes, element))]
 
     def reset(self) -> None:
         self.u = self.zeros_command()

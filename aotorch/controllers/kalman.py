@@ -33,6 +33,13 @@ class KFConfig(KalmanTypeConfig):
                                                              "the measured solve time at the frame rate)")
 
 
+def kf_bytes(s) -> int:
+    """Dense D [p, n_act], Q, the doubling iterates (A_k, G_k, H_k, the [n, 2n] solve and products: ~10 n^2),
+    the innovation covariance [p, p] and the gain [2 n_act, p] (float64); ``s``: the
+    :class:`aotorch.memory.Sizes` of the system."""
+    return 8 * (2 * s.p * s.n_act + 10 * s.n_act ** 2 + s.p ** 2 + 3 * s.p * s.n_act)
+
+
 def reduced_riccati(a: float, D: torch.Tensor, Q: torch.Tensor, r_var: float, tol: float, max_iter: int):
     """P, the stationary prior covariance of phi_k given the slopes of phi_0 .. phi_{k-1}:
 
@@ -83,6 +90,10 @@ class KalmanFilter(Controller):
         self.riccati_s0, self.cache_hit0 = self.riccati_s, self.cache_hit
         self.pol = PseudoOpenLoop(plant)
         self.reset()
+
+    @classmethod
+    def memory_bytes(cls, run, sizes, element):
+        return [("telescope.n_subaps", "the KF Riccati solve", kf_bytes(sizes))]
 
     @property
     def r_var(self) -> float:
