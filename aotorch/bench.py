@@ -136,7 +136,7 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     for _ in range(warmup):
         ctrl.step(y)
     problem = ctrl.local_problem(y)
-    # steps and analyses interleaved, so that both medians see the same machine (its speed drifts by up to 1.5x)
+    # steps and analyses interleaved, so that both medians see the same machine (its speed drifts)
     step_ms, analysis_ms = [], []
     for _ in range(repeats):
         step_ms += _time(lambda: ctrl.step(y), dev, 0, 1)
@@ -253,7 +253,7 @@ def report(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m aotorch.bench", description=__doc__.split("\n")[0],
-                                 epilog="Time on a quiet machine: other processes slow 2-thread runs 5-45x.")
+                                 epilog="Time on a quiet machine: other processes slow threaded runs.")
     ap.add_argument("--telescope", default="16m", help=f"comma list of {', '.join(TELESCOPES)} (default 16m)")
     timed = timed_laws()
     ap.add_argument("--laws", default=",".join(timed), help=f"comma list of {', '.join(timed)} (the laws with "

@@ -5,7 +5,7 @@
 * :class:`Cache` stores each value with a CRC-32 of its bytes (v2 entries; v1 entries, checked by SHA-256, are
   still read); a missing, unreadable, truncated or damaged entry is recomputed and replaced atomically with one
   warning line on stderr, never used. CRC-32 detects the damage a cache meets (truncation, flipped bits) and
-  is about ten times faster than SHA-256 (README), which matters for entries of a GB (a 40 m KF gain).
+  costs a fraction of a cryptographic hash's work per byte, which matters for entries of a GB (a 40 m KF gain).
 * :func:`write_atomic` writes through a temporary file in the same directory and a rename, so a reader (or a
   concurrent sweep job computing the same entry) never sees half a file.
 """

@@ -59,7 +59,7 @@ class DeformableMirror:
         """
         from .linalg import flush_tiny
 
-        # in float64 with the subnormal far couplings set to 0 (40 m: 2.7 s instead of 40 s in float32)
+        # in float64 with the subnormal far couplings set to 0 (subnormal arithmetic is slow on CPUs)
         m = flush_tiny(self.influence_at_actuators().to(torch.float64))
         return flush_tiny(torch.cholesky_inverse(torch.linalg.cholesky(m))).to(dtype or self.dtype)
 

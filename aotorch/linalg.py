@@ -390,8 +390,8 @@ def ensemble_gram(HXf: torch.Tensor, y: torch.Tensor, r_inv: torch.Tensor,
     # Masking (rather than relying on 0 * value) keeps non-finite padding out.
     Yp = (HXf - ym[..., None]).masked_fill_(~observed[..., None], 0.0)
     innovation = torch.where(observed, y - ym, 0.0)
-    # C^T = R^-1 Y' [..., p, m] in Y''s layout: the GEMM C Y' reads both operands the same way (10-15 % faster at
-    # 40 m than C materialised as [..., m, p]; the same products and sums, bit for bit)
+    # C^T = R^-1 Y' [..., p, m] in Y''s layout: the GEMM C Y' reads both operands the same way (no transposed copy
+    # of C as [..., m, p]; the same products and sums, bit for bit)
     Ct = Yp * r_inv[..., :, None]
     A = Ct.mT @ Yp
     if isinstance(prior, float):

@@ -62,8 +62,8 @@ class Plant:
 
         Fried WFS: the map of :meth:`dm_slopes` applied to every poke at once. Poke b puts the surface
         (C H^T)[:, r_b] (C H^T)[:, c_b]^T on the subaperture corners, so the corner values at the actuators are
-        G[a, b] = (C H^T)[r_a, r_b] (C H^T)[c_a, c_b]  [n_act, n_act] and M_int = D G (sparse D): 40 m in about
-        a second instead of 5177 full-surface pokes (85 s). The gradient WFS pokes the full surface."""
+        G[a, b] = (C H^T)[r_a, r_b] (C H^T)[c_a, c_b]  [n_act, n_act] and M_int = D G (sparse D): two
+        products of [n_act, n_act] instead of n_act full-surface pokes. The gradient WFS pokes the full surface."""
         if self.wfs.model != "fried":
             return self.dm.interaction_matrix(self.wfs)
         rc = torch.as_tensor(self.geometry.actuator_rc, device=self.device)
@@ -102,7 +102,7 @@ class Plant:
         the coupling and L0).
         """
         g = self.geometry
-        if self.dm_fit == "interpolate":            # float64 M_a^{-1}: 40 m 5 s, cached; cast as dm.fit_matrix does
+        if self.dm_fit == "interpolate":            # float64 M_a^{-1}, cached; cast as dm.fit_matrix does
             prefix, key = "fiti", fingerprint("fit-interpolate", 1, g, self.dm.coupling)
             compute = lambda: self.dm.fit_matrix(dtype=torch.float64).cpu()     # noqa: E731
         else:

@@ -114,8 +114,8 @@ class FriedModel:
     For subaperture (i, j) with corner phases a = phi(i, j), b = phi(i, j+1), c = phi(i+1, j), e = phi(i+1, j+1):
         s_x = ((b + e) - (a + c)) / 2,   s_y = ((c + e) - (a + b)) / 2.
     Piston and waffle ((-1)^(r+c)) give zero slopes; a tilt gives the exact difference across the subaperture.
-    Applied as a sparse CSR product (4 entries per row; at 40 m several times faster than gathering the corners on
-    a CPU, and cuSPARSE on a GPU); ``dense()`` gives D [p, n_act].
+    Applied as a sparse CSR product (4 entries per row: 4 p multiply-adds instead of p n_act for a dense D;
+    cuSPARSE on a GPU); ``dense()`` gives D [p, n_act].
     """
 
     def __init__(self, geometry: Geometry, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64):

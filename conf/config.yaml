@@ -1,4 +1,4 @@
-# aotorch default: a short, meaningful 8 m closed-loop run (integrator), < 1 min on a 2-core CPU.
+# aotorch default: a short, meaningful 8 m closed-loop run (integrator), 1000 frames.
 # Every field is declared, with its type, range and meaning, in the schemas of aotorch/config.py (telescope,
 # atmosphere, wfs, dm, sim, model) and of each law's module (controller); the files here only choose presets.
 defaults:

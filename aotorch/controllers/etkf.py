@@ -126,7 +126,7 @@ class ETKF(Controller):
     spurious cross-covariance between V_{k-1} and the slopes is replaced by its true value 0 (a Schur
     localisation in time). With ``false`` the transform is applied to the whole x (the textbook augmented
     update), whose spurious V-slope correlations degrade small ensembles and make the mean error grow
-    exponentially at a = 0.98 (see the README).
+    exponentially at a = 0.98 (docs/results.md, noise localisation).
 
     Divergence is checked at each log interval (no per-frame host sync): the run stops with DivergenceError
     when the ensemble is not finite, when its spread falls below ``collapse_ratio`` times its initial value, or
@@ -278,7 +278,7 @@ class ETKF(Controller):
         """The threads that the batch of ``batch`` m x m eigendecompositions is spread over on a CPU
         (:func:`aotorch.linalg.batched_eigh`, one LAPACK thread each, the same bits for any count): the process's
         :func:`aotorch.linalg.get_workers` when that is > 1 and the batch's work, batch m^3, is at least
-        ``PARALLEL_EIGH_WORK`` (below it the threads cost more than they save: README, Speed); None elsewhere (one
+        ``PARALLEL_EIGH_WORK`` (below it the threads cost more than they save: docs/speed.md); None elsewhere (one
         call on torch's threads: the global ETKF's one matrix, small batches, other devices)."""
         workers = get_workers()
         big = batch > 1 and batch * self.m ** 3 >= PARALLEL_EIGH_WORK

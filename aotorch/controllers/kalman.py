@@ -171,7 +171,7 @@ class KalmanFilter(Controller):
             self.pending = None
         n = self.n_act
         y_pol = self.pol(y)
-        innovation = y_pol - self.plant.fried.apply(self.x[n:])       # sparse D (40 m: 1 vs 13 ms dense)
+        innovation = y_pol - self.plant.fried.apply(self.x[n:])       # sparse D: 4 p flop, not 2 p n_act
         self.innovation_rms = innovation.square().mean().sqrt()
         x_pred = torch.cat([self.a * self.x[:n], self.x[:n]]) + self.A1H @ innovation
         self.x = x_pred

@@ -166,7 +166,7 @@ class LETKF(ETKF):
         f = self.forecast
         rows = self.analysed_rows(f)
         m = rows.shape[1]
-        # index_select of flat indices: the same rows as rows[gather], about 3x faster than advanced indexing
+        # index_select of flat indices: the same rows as rows[gather], without advanced indexing's index broadcast
         obs = self.obs_gather.reshape(-1)
         X = rows.index_select(0, self.state_gather.reshape(-1)).reshape(*self.state_gather.shape, m)
         HX = f.HX.index_select(0, obs).reshape(*self.obs_gather.shape, m)

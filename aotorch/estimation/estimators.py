@@ -111,9 +111,8 @@ class TurbulenceEstimator:
         noise variance differs from the long window's by more than ``restart`` (relative), the turbulence has
         changed: both windows forget every frame (:meth:`SlopeStatistics.reset`; the short one too, or its frames
         from before the change would set off another restart) and this estimate is the short window's. A
-        forgetting window of W frames follows a step with a lag of about W frames (the seed-mean r0
-        error of a 500-frame window settles within 5 % some 850 frames after the README's step); after a restart
-        the next estimates average only frames after the change. Its cost: O(p L) more work per frame.
+        forgetting window of W frames follows a step with a lag of about W frames (docs/profiler.md); after a
+        restart the next estimates average only frames after the change. Its cost: O(p L) more work per frame.
     restart_window : forgetting time of the short window (frames, >= 1; checked with ``restart`` > 0); None:
         window / 5.
 

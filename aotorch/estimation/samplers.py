@@ -90,7 +90,8 @@ class CirculantSampler:
         self._rows, self._cols = int(self._rc[:, 0].max()) + 1, int(self._rc[:, 1].max()) + 1
         self._flat = torch.as_tensor(self._rc[:, 0] * self._cols + self._rc[:, 1], device=device)
         self.device, self.dtype = torch.device(device), dtype
-        # measured on 2 CPU cores: Cholesky draws are faster up to 16 m (877 actuators)
+        # Cholesky draws cost 2 n_act^2 m flop, the FFT's about 2.5 m T^2 log2(T^2) plus T^2 m / 2 normals: the
+        # factor wins on small pupils (up to 16 m, 877 actuators)
         self.method = method if method != "auto" else ("cholesky" if geometry.n_actuators <= 1000 else "fft")
         self._chol = None
 

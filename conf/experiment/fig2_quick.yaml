@@ -1,6 +1,6 @@
 # @package _global_
-# experiment=fig2, short: 200 frames, two noise levels, members 16 and 64, seeds 0 and 1 (12 jobs, under a minute
-# on 2 cores).
+# experiment=fig2, short: 200 frames, two noise levels, members 16 and 64, seeds 0 and 1 (12 jobs;
+# docs/usage.md gives its wall time).
 defaults:
   - fig2
 sim:

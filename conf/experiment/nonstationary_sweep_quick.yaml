@@ -1,6 +1,7 @@
 # @package _global_
 # experiment=nonstationary_sweep, short: the change at frame 150 of 300, the estimated profiler warmed up in 50
-# frames, the ensembles at 64 members only (10 jobs, about a minute on 2 cores).
+# frames, the ensembles at 64 members only (10 jobs; docs/usage.md
+# gives its wall time).
 defaults:
   - nonstationary_sweep
 atmosphere:
