@@ -19,7 +19,8 @@ import importlib
 from .atmosphere import FrozenFlowAtmosphere
 from .controllers import CONTROLLERS, build_controller
 from .geometry import build_geometry, decompose
-from .linalg import SOLVERS, etkf_analysis, etkf_weights, solve_filter_dare
+from .linalg import SOLVERS, etkf_analysis, etkf_weights
+from .riccati import solve_filter_dare
 from .schema import ConfigError
 from .screens import von_karman_screens
 from .turbulence import von_karman_covariance

@@ -21,8 +21,8 @@ from omegaconf.errors import OmegaConfBaseException
 from .callbacks import FAILED
 from .config import BURN_IN, CONF_DIR, explain, parse_config
 from .controllers.base import DivergenceError
-from .linalg import RiccatiError
 from .loop import RunInterrupted
+from .riccati import RiccatiError
 from .run import default_threads, run_experiment
 from .schema import ConfigError
 

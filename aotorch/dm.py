@@ -57,7 +57,7 @@ class DeformableMirror:
         M_a is symmetric positive definite (condition number about 15 for c = 0.3), so F is well conditioned.
         Returned in ``dtype`` (default: the DM's).
         """
-        from .linalg import flush_tiny
+        from .riccati import flush_tiny
 
         # in float64 with the subnormal far couplings set to 0 (subnormal arithmetic is slow on CPUs)
         m = flush_tiny(self.influence_at_actuators().to(torch.float64))

@@ -20,7 +20,7 @@ import torch
 from aotorch.config import ConfigError, parse_config
 from aotorch.controllers.kalman import KalmanFilter, augmented_gain, reduced_riccati
 from aotorch.geometry import build_geometry
-from aotorch.linalg import RiccatiError
+from aotorch.riccati import RiccatiError
 from aotorch.run import build_system, build_turbulence_model
 from aotorch.turbulence import TurbulenceParams, von_karman_covariance
 from aotorch.wfs import FriedModel

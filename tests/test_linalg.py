@@ -10,17 +10,15 @@ import torch
 
 from aotorch.linalg import (
     SOLVERS,
-    RiccatiError,
     analysis_flops,
     apply_transform,
     batched_eigh,
     etkf_analysis,
     etkf_weights,
     inverse_sqrt,
-    kalman_gain,
     newton_schulz_root,
-    solve_filter_dare,
 )
+from aotorch.riccati import RiccatiError, kalman_gain, solve_filter_dare
 
 
 def _rel(a, b):
@@ -567,7 +565,7 @@ def test_kalman_gain_singular_innovation_raises():
 
 
 def test_flush_tiny_zeroes_only_negligible_entries():
-    from aotorch.linalg import flush_tiny
+    from aotorch.riccati import flush_tiny
 
     t = torch.tensor([1.0, -1e-31, 1e-20, 5e-324, -2.0], dtype=torch.float64)
     assert flush_tiny(t).tolist() == [1.0, 0.0, 1e-20, 0.0, -2.0]

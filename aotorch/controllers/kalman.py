@@ -9,7 +9,7 @@ from typing import Optional
 import torch
 
 from ..cache import announced, fingerprint
-from ..linalg import RiccatiError, flush_tiny, kalman_gain, solve_filter_dare
+from ..riccati import RiccatiError, flush_tiny, kalman_gain, solve_filter_dare
 from ..schema import bounded, one_of
 from ..turbulence import TurbulenceParams
 from .base import Controller, KalmanTypeConfig, PseudoOpenLoop
