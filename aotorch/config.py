@@ -212,6 +212,9 @@ class SimConfig:
     image_interval: int = bounded(500, 0, 10**9, doc="frames between residual-phase images (0: none)")
     image_scale: float = bounded(1.5, 0, 1000, lo_open=True, doc="colour scale of the residual-phase images: "
                                                                "+-image_scale rad (one scale for every run)")
+    reference_interval: int = bounded(0, 0, 10**9, doc="the reference rows (summary reference_*: the "
+                                                       "actuator-phase oracle with both DM fits, the DM fitting "
+                                                       "limit) on every this-many-th frame (0: none)")
     draw_geometry: bool = described(False, doc="draw the pupil, actuators and, with controller=letkf, the domains "
                                                "into <run dir>/geometry.png and .svg (needs matplotlib: "
                                                ".[plots])")

@@ -97,7 +97,7 @@ def _sync(device: torch.device) -> None:
 
 def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 0, log_interval: int = 100,
              image_interval: int = 0, logger=None, progress: bool = False, divergence_windows: int = 3,
-             profiler=None) -> LoopResult:
+             profiler=None, references=None) -> LoopResult:
     """Run ``steps`` frames of the closed loop at the AO frame rate.
 
     Timing convention (frame k, phi_k = atmosphere.step()):
@@ -108,7 +108,8 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
         sigma2_k   = piston-removed variance of residual_k over the pupil.
     At the frame before each log point the law's prediction of phi_{k+1} is compared with the true phase at
     the actuators (piston removed) and logged next to the law's own scalars (e.g. the ensemble spread).
-    The truth at frame k (r0, wind scale, the WFS noise variance) is ``system.schedule.at(k)``.
+    The truth at frame k (r0, wind scale, the WFS noise variance) is ``system.schedule.at(k)``; ``references``
+    (:class:`aotorch.references.ReferenceRows`, optional) sees each frame's true phase, which no law receives.
     ``profiler`` (default: the oracle, :class:`aotorch.estimation.profilers.OracleProfiler`) sees y_k and
     u_{k-2} at each frame; whatever it reports reaches the law through ``controller.turbulence_changed``
     before the law's step.
@@ -142,6 +143,8 @@ def run_loop(system: System, controller: Controller, steps: int, *, seed: int = 
     try:
         for k in tqdm(range(steps), disable=not progress, desc=controller.name, unit="frame", mininterval=1.0):
             phi = atm.step()
+            if references is not None:
+                references.observe(k, phi)
             if pending is not None:
                 err = plant.wfs.actuator_phase(phi) - pending
                 logger.estimate(k, (err - err.mean()).square().mean().sqrt())

@@ -65,6 +65,15 @@ def minimum_variance_fit_bytes(s: Sizes, chunk: int = 8192) -> int:
     return 8 * (4 * s.n_act ** 2 + 3 * chunk * s.n_act)
 
 
+def reference_bytes(s: Sizes, steps: int, element: int) -> int:
+    """The reference rows (:mod:`aotorch.references`): the separable Gram [n_a^2, n_a^2] and its factor
+    Q [n_a^2, n_pix] (float64, n_a = n_subaps + 1), G, its eigenvectors and the projector [n_act^2] (float64), the
+    two DM fits, the minimum-variance fit's build and three series of ``steps``."""
+    n_a2 = (s.n_subaps + 1) ** 2
+    return 8 * (n_a2 ** 2 + 2 * n_a2 * s.n_pix + 4 * s.n_act ** 2) + 2 * element * s.n_act ** 2 \
+        + minimum_variance_fit_bytes(s) + 3 * element * steps
+
+
 def series_bytes(steps: int, element: int, log_interval: int, estimates: int) -> int:
     """What grows with the run length: the per-frame residual and open-loop variances ([steps] each, in the run's
     dtype) and their float64 copies for the averages, one step time per log window (a Python float in a list) and,
@@ -86,6 +95,8 @@ def run_estimate(run) -> list[tuple[str, str, int]]:
     estimates = sim.steps // run.profiler.interval + 1 if run.profiler.name == "estimated" else 0
     out.append(("sim.steps", f"the per-frame series of {sim.steps} frames",
                 series_bytes(sim.steps, element, sim.log_interval, estimates)))
+    if sim.reference_interval:
+        out.append(("sim.reference_interval", "the reference rows", reference_bytes(s, sim.steps, element)))
     from .controllers import CONTROLLERS
 
     law = CONTROLLERS[run.controller.name].cls

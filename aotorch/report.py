@@ -27,7 +27,9 @@ import sys
 import numpy as np
 
 COLUMNS = ("telescope", "noise_variance", "controller", "members", "piston", "gain", "kf_mode", "ar1",
-           "driving_noise", "profiler", "seed", "steps", "coherent_energy", "residual_variance", "ms_per_step")
+           "driving_noise", "profiler", "seed", "steps", "coherent_energy", "residual_variance", "ms_per_step",
+           "reference_actuator_phase_minimum_variance", "reference_actuator_phase_interpolate",
+           "reference_fitting_limit")         # the reference rows, where a run has them (sim.reference_interval)
 MISSING_NOTE = "no summary.json: the job failed or has not finished"
 
 

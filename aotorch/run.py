@@ -31,6 +31,7 @@ from .logger import RunLogger
 from .loop import run_loop
 from .memory import check_memory
 from .metrics import coherent_energy
+from .references import ReferenceRows
 from .schema import ConfigError
 from .system import Plant, System
 from .wfs import FriedModel, ShackHartmann
@@ -140,7 +141,7 @@ def setup_id(run: RunConfig) -> str:
     for group in ("controller", "model"):
         cfg.pop(group)
     for key in ("progress", "log_interval", "image_interval", "image_scale", "draw_geometry", "cache_dir", "device",
-                "divergence_windows", "max_memory_gb", "threads", "workers"):
+                "divergence_windows", "max_memory_gb", "threads", "workers", "reference_interval"):
         cfg["sim"].pop(key)
     return fingerprint(cfg)[:16]
 
@@ -196,11 +197,12 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str,
     summary["build_s"] = time.perf_counter() - t0
     log.info("built %s / %s in %.2f s", run.telescope.name, run.controller.name, summary["build_s"])
     profiler = build_profiler(run, system)
+    references = ReferenceRows(system.plant, sim.steps, sim.reference_interval) if sim.reference_interval else None
     logger = RunLogger(run_dir, sim.burn_in, sim.image_scale)
     try:
         result = run_loop(system, controller, sim.steps, seed=sim.seed, log_interval=sim.log_interval,
                           image_interval=sim.image_interval, logger=logger, progress=sim.progress,
-                          divergence_windows=sim.divergence_windows, profiler=profiler)
+                          divergence_windows=sim.divergence_windows, profiler=profiler, references=references)
     except BaseException:
         logger.writer.close()          # what was logged stays readable; no summary.json
         raise
@@ -216,6 +218,8 @@ def run_experiment(cfg: RunConfig | Mapping[str, Any], run_dir: str,
     })
     summary.update(controller.summary())
     summary.update(profiler.summary())
+    if references is not None:
+        summary.update(references.summary(sim.burn_in))
     if CONTROLLERS[run.controller.name].cls.needs_model:
         summary["model_id"] = model_id(run)
     logger.close(hparams(run), {k: summary[k] for k in ("coherent_energy", "residual_variance", "ms_per_step")})

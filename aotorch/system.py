@@ -96,13 +96,19 @@ class Plant:
 
     @cached_property
     def fit_matrix(self) -> torch.Tensor:
-        """F [n_act, n_act]: phase at the actuators -> commands, by ``dm_fit``: ``interpolate``
+        """F [n_act, n_act]: phase at the actuators -> commands, by ``dm_fit`` (:meth:`fit`)."""
+        return self.fit(self.dm_fit)
+
+    def fit(self, kind: str) -> torch.Tensor:
+        """The DM fit ``kind`` [n_act, n_act] on the plant's device and dtype: ``interpolate``
         (DeformableMirror.fit_matrix, cached under a fingerprint of the geometry and the coupling) or
         ``minimum_variance`` (DeformableMirror.minimum_variance_fit, cached under a fingerprint of the geometry,
         the coupling and L0).
         """
+        if kind not in DM_FITS:
+            raise ArgumentError("fit", f"must be one of {', '.join(DM_FITS)}, got {kind!r}")
         g = self.geometry
-        if self.dm_fit == "interpolate":            # float64 M_a^{-1}, cached; cast as dm.fit_matrix does
+        if kind == "interpolate":                   # float64 M_a^{-1}, cached; cast as dm.fit_matrix does
             prefix, key = "fiti", fingerprint("fit-interpolate", 1, g, self.dm.coupling)
             compute = lambda: self.dm.fit_matrix(dtype=torch.float64).cpu()     # noqa: E731
         else:
