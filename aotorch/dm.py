@@ -63,16 +63,72 @@ class DeformableMirror:
         m = flush_tiny(self.influence_at_actuators().to(torch.float64))
         return flush_tiny(torch.cholesky_inverse(torch.linalg.cholesky(m))).to(dtype or self.dtype)
 
-    def minimum_variance_fit(self, L0: float, chunk: int = 8192) -> torch.Tensor:
+    def pupil_gram(self) -> tuple[torch.Tensor, torch.Tensor]:
+        r"""(G, s) in float64 on the CPU: G = N_P^T N_P [n_act, n_act] and s = N_P^T 1 [n_act], N_P the DM on the
+        pupil pixels P (mask M), from the separable influence functions:
+
+            G[a, b] = sum_{y, x} M(y, x) h_ra(y) h_rb(y) h_ca(x) h_cb(x) = (Q M Q^T)[(r_a, r_b), (c_a, c_b)],
+
+        Q[(r, r'), y] = h_r(y) h_r'(y) [n_a^2, n_pix]: 2 n_a^2 n_pix (n_pix + n_a^2) flop instead of the dense
+        2 n_P n_act^2."""
+        g = self.geometry
+        h = self.h1d.to("cpu", torch.float64)                                    # [n_a, n_pix]
+        n_a = h.shape[0]
+        mask = torch.as_tensor(g.pupil, dtype=torch.float64)                     # [n_pix, n_pix], rows = y
+        q = (h[:, None, :] * h[None, :, :]).reshape(n_a * n_a, -1)               # [n_a^2, n_pix]
+        full = q @ mask @ q.T                                                    # [(r, r'), (c, c')]
+        rc = torch.as_tensor(g.actuator_rc)
+        r, c = rc[:, 0], rc[:, 1]
+        return full[(r[:, None] * n_a + r[None, :]), (c[:, None] * n_a + c[None, :])], (h @ mask @ h.T)[r, c]
+
+    def fit_method(self, method: str = "auto") -> str:
+        """The evaluation of :meth:`minimum_variance_fit`: ``direct`` up to 1000 actuators, else ``lattice``."""
+        if method not in ("auto", "direct", "lattice"):
+            raise ArgumentError("method", f"must be auto, direct or lattice, got {method!r}")
+        return method if method != "auto" else "direct" if self.geometry.n_actuators <= 1000 else "lattice"
+
+    def fit_flop(self, method: str = "auto") -> float:
+        """Flop of :meth:`minimum_variance_fit` by ``method`` (the products; the two solves add 2 n_act^3)."""
+        g = self.geometry
+        n_act, n_a, n_pix = g.n_actuators, g.n_subaps + 1, g.n_pix
+        if self.fit_method(method) == "direct":
+            return 4.0 * int(g.pupil.sum()) * n_act ** 2
+        return 2.0 * n_a ** 2 * n_pix * (n_pix + n_a ** 2) + 2.0 * n_act * n_a * n_pix * (n_pix + n_a)
+
+    def minimum_variance_fit(self, L0: float, chunk: int = 8192, method: str = "auto") -> torch.Tensor:
         """F = (N_P^T N_P)^{-1} N_P^T Sigma_pa Sigma_aa^{-1} [n_act, n_act]: the commands minimising
         E || N u - phi ||^2 over the pupil pixels P given the phase at the actuators, for Von Karman phase.
 
         Sigma_pa Sigma_aa^{-1} phi_a is the conditional mean of the pupil phase given its actuator values (the
         Von Karman interpolation, independent of r0); N_P [n_pix_pupil, n_act] is the DM on the pupil pixels.
-        Sigma is evaluated by linear interpolation of B_VK(r) tabulated every D / 2^16 (relative error < 1e-6);
-        cost 2 n_pupil n_act^2 flop (16 m: 1.2e11), meant for up to a few thousand actuators.
-        Computed and returned in float64 on the CPU (the caller casts).
+        Two exact evaluations of G = N_P^T N_P and C = N_P^T Sigma_pa:
+
+        * ``direct``: chunked dense products of N_P with itself and with Sigma_pa, B_VK(r) by linear
+          interpolation of a table every D / 2^16 (relative error < 1e-6); 4 n_P n_act^2 flop (16 m: 2.4e11);
+        * ``lattice``: G from the separable influence functions (:meth:`pupil_gram`) and, since every actuator
+          sits on the pixel lattice (a corner, half a pixel from the centres), Sigma_pa[:, a] is a crop of one
+          table T[di, dj] = B_VK(pixel (|(di + 1/2, dj + 1/2)|)) of (2 n_pix + 1)^2 offsets, so that
+          C[:, a] = (h (M o crop_a) h^T)[r_b, c_b]: 2 n_act n_a n_pix (n_pix + n_a) flop (40 m: 5.6e11, against
+          5.4e13 direct), B_VK exact.
+
+        ``auto``: ``direct`` up to 1000 actuators (8 m, 16 m), ``lattice`` above. Computed and returned in float64
+        on the CPU (the caller casts).
         """
+        from .turbulence import von_karman_covariance
+
+        g = self.geometry
+        method = self.fit_method(method)
+        xy_a = torch.as_tensor(g.actuator_xy, dtype=torch.float64)
+        if method == "lattice":
+            gram, _ = self.pupil_gram()
+            cross = self._lattice_cross(L0)
+        else:
+            gram, cross = self._direct_products(L0, chunk, xy_a)
+        s_aa = von_karman_covariance(torch.cdist(xy_a, xy_a), 1.0, L0)
+        return torch.linalg.solve(gram, torch.linalg.solve(s_aa, cross.T).T)     # cross Sigma_aa^{-1} (symmetric)
+
+    def _direct_products(self, L0: float, chunk: int, xy_a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N_P^T N_P, N_P^T Sigma_pa) by chunked dense products over the pupil pixels (float64, CPU)."""
         from .turbulence import von_karman_covariance
 
         g = self.geometry
@@ -84,7 +140,6 @@ class DeformableMirror:
             i = t.long()
             return torch.lerp(table[i], table[i + 1], t - i)
 
-        xy_a = torch.as_tensor(g.actuator_xy, dtype=torch.float64)
         rc = torch.as_tensor(g.actuator_rc)
         rows, cols = torch.nonzero(torch.as_tensor(g.pupil), as_tuple=True)
         ps = g.pixel_scale
@@ -98,8 +153,25 @@ class DeformableMirror:
             s_pa = cov(torch.cdist(xy_p[sl], xy_a))                                 # [chunk, n_act]
             gram += n_p.T @ n_p
             cross += n_p.T @ s_pa
-        s_aa = von_karman_covariance(torch.cdist(xy_a, xy_a), 1.0, L0)
-        return torch.linalg.solve(gram, torch.linalg.solve(s_aa, cross.T).T)     # cross Sigma_aa^{-1} (symmetric)
+        return gram, cross
+
+    def _lattice_cross(self, L0: float) -> torch.Tensor:
+        """C = N_P^T Sigma_pa [n_act, n_act] from crops of one covariance table (see :meth:`minimum_variance_fit`)."""
+        from .turbulence import von_karman_covariance
+
+        g = self.geometry
+        n, q = g.n_pix, g.pixels_per_subap
+        offsets = torch.arange(-n, n + 1, dtype=torch.float64) + 0.5                 # pixel centre - corner
+        table = torch.as_tensor(von_karman_covariance(g.pixel_scale * torch.hypot(offsets[:, None],
+                                                                                   offsets[None, :]).numpy(), 1.0, L0))
+        h = self.h1d.to("cpu", torch.float64)                                        # [n_a, n_pix]
+        mask = torch.as_tensor(g.pupil, dtype=torch.float64)
+        rc = torch.as_tensor(g.actuator_rc)
+        cross = torch.empty(g.n_actuators, g.n_actuators, dtype=torch.float64)
+        for a, (r, c) in enumerate(rc.tolist()):
+            crop = table[n - r * q:2 * n - r * q, n - c * q:2 * n - c * q]             # B(x_p - x_a) [n_pix, n_pix]
+            cross[:, a] = (h @ (mask * crop) @ h.T)[rc[:, 0], rc[:, 1]]
+        return cross
 
     def interaction_matrix(self, wfs, chunk: int = 128) -> torch.Tensor:
         """M_int [p, n_act]: geometric WFS slopes of each actuator poke, M_int[:, a] = S(N e_a).

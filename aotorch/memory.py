@@ -61,8 +61,10 @@ def plant_bytes(s: Sizes, element: int) -> int:
 
 
 def minimum_variance_fit_bytes(s: Sizes, chunk: int = 8192) -> int:
-    """Gram and cross products [n_act^2], Sigma_aa, the [chunk, n_act] blocks (float64)."""
-    return 8 * (4 * s.n_act ** 2 + 3 * chunk * s.n_act)
+    """Gram and cross products [n_act^2], Sigma_aa, and the larger of the direct evaluation's [chunk, n_act] blocks
+    and the lattice evaluation's separable Gram [n_a^2, n_a^2] and covariance table [(2 n_pix + 1)^2] (float64)."""
+    n_a2 = (s.n_subaps + 1) ** 2
+    return 8 * (4 * s.n_act ** 2 + max(3 * chunk * s.n_act, n_a2 ** 2 + 2 * n_a2 * s.n_pix + (2 * s.n_pix + 1) ** 2))
 
 
 def reference_bytes(s: Sizes, steps: int, element: int) -> int:

@@ -18,12 +18,8 @@ Each is reported as the laws' coherent energy is, E = mean_k exp(-sigma^2_k) ove
 burn-in (every ``interval``-th frame). No law receives any of this: the loop hands the reference the true phase
 after the law's step.
 
-G is built from the separable influence functions h (N u = H^T U H, :class:`aotorch.dm.DeformableMirror`):
-
-    G_full[(r, c), (r', c')] = sum_{y, x} M(y, x) h_r(y) h_r'(y) h_c(x) h_c'(x) = (Q M Q^T)[(r, r'), (c, c')],
-
-Q[(r, r'), y] = h_r(y) h_r'(y) [n_a^2, n_pix], M the pupil mask: 2 n_a^2 n_pix (n_pix + n_a^2) flop instead of
-2 n_P n_act^2 for the dense N_P (40 m: 7e10 against 2.7e13).
+N_P^T N_P comes from the separable influence functions (:meth:`aotorch.dm.DeformableMirror.pupil_gram`: 7e10 flop
+at 40 m, against 2.7e13 for the dense N_P).
 """
 from __future__ import annotations
 
@@ -35,22 +31,6 @@ from .metrics import residual_variance
 from .system import Plant
 
 ROWS = ("actuator_phase_minimum_variance", "actuator_phase_interpolate", "fitting_limit")
-
-
-def fitting_gram(plant: Plant) -> tuple[torch.Tensor, torch.Tensor]:
-    """(G, s) in float64 on the CPU: G = N_P^T N_P [n_act, n_act] (by the separable sum above) and s = N_P^T 1
-    [n_act], N_P the DM on the pupil pixels."""
-    g, dm = plant.geometry, plant.dm
-    h = dm.h1d.to("cpu", torch.float64)                                          # [n_a, n_pix]
-    n_a = h.shape[0]
-    mask = torch.as_tensor(g.pupil, dtype=torch.float64)                         # [n_pix, n_pix] rows = y
-    q = (h[:, None, :] * h[None, :, :]).reshape(n_a * n_a, -1)                   # [n_a^2, n_pix]
-    full = q @ mask @ q.T                                                        # [(r, r'), (c, c')]
-    rc = torch.as_tensor(g.actuator_rc)
-    r, c = rc[:, 0], rc[:, 1]
-    gram = full[(r[:, None] * n_a + r[None, :]), (c[:, None] * n_a + c[None, :])]
-    s = (h @ mask @ h.T)[r, c]
-    return gram, s
 
 
 class ReferenceRows:
@@ -68,7 +48,7 @@ class ReferenceRows:
         dev, dt = plant.device, plant.dtype
         self.fits = {"actuator_phase_minimum_variance": plant.fit("minimum_variance"),
                      "actuator_phase_interpolate": plant.fit("interpolate")}
-        gram, s = fitting_gram(plant)
+        gram, s = plant.dm.pupil_gram()
         n_pupil = int(plant.geometry.pupil.sum())
         lam, v = torch.linalg.eigh(gram - torch.outer(s, s) / n_pupil)           # G = N_P^T Pi N_P, PSD
         keep = lam > 1e-12 * lam.max()

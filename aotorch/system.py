@@ -91,8 +91,9 @@ class Plant:
         return self.fried.apply(corners[self.dm.actuator_index])
 
     def fit_key(self) -> str:
-        """Fingerprint of everything the minimum-variance fit depends on: the geometry, the coupling and L0."""
-        return fingerprint("fit", 2, self.geometry, self.dm.coupling, self.L0)
+        """Fingerprint of everything the minimum-variance fit depends on: its evaluation
+        (:meth:`DeformableMirror.fit_method`), the geometry, the coupling and L0."""
+        return fingerprint("fit", 3, self.dm.fit_method(), self.geometry, self.dm.coupling, self.L0)
 
     @cached_property
     def fit_matrix(self) -> torch.Tensor:
@@ -113,12 +114,12 @@ class Plant:
             compute = lambda: self.dm.fit_matrix(dtype=torch.float64).cpu()     # noqa: E731
         else:
             prefix, key = "fit", self.fit_key()
-            flop = 2 * int(g.pupil.sum()) * g.n_actuators ** 2
+            flop = self.dm.fit_flop() + 2.0 * g.n_actuators ** 3
             compute = lambda: self.dm.minimum_variance_fit(self.L0)      # noqa: E731
             if flop > 1e10:
-                compute = announced(f"computing the minimum-variance DM fit of {g.n_actuators} actuators ({flop:.1e}"
-                                    f" flop, a float64 result of {8 * g.n_actuators ** 2 / 1e9:.2g} GB; cached)",
-                                    compute)
+                compute = announced(f"computing the minimum-variance DM fit of {g.n_actuators} actuators "
+                                    f"({self.dm.fit_method()}, {flop:.1e} flop, a float64 result of "
+                                    f"{8 * g.n_actuators ** 2 / 1e9:.2g} GB; cached)", compute)
         fit, _ = self.cache.get(prefix, key, compute)
         return fit.to(self.device, self.dtype)
 

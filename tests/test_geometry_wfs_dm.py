@@ -129,3 +129,19 @@ def test_pol_slopes_of_the_dm_are_those_of_its_surface(model):
     # column by column: each actuator poked through the full DM surface and the WFS
     torch.testing.assert_close(plant.interaction_matrix, plant.dm.interaction_matrix(plant.wfs), rtol=0,
                                atol=1e-12)
+
+
+@pytest.mark.parametrize("telescope", [["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8"],
+                                       ["telescope=8m"]])
+def test_lattice_minimum_variance_fit_equals_the_direct_sum(tmp_path, telescope):
+    """The lattice evaluation (separable Gram, Sigma_pa as crops of one covariance table) and the direct chunked
+    sums give one F: they differ by the direct sum's tabulated B_VK (relative error < 1e-6)."""
+    from conftest import load_run
+
+    from aotorch.run import build_system
+
+    dm = build_system(load_run(tmp_path, telescope)).plant.dm
+    direct = dm.minimum_variance_fit(25.0, method="direct")
+    lattice = dm.minimum_variance_fit(25.0, method="lattice")
+    assert float((direct - lattice).abs().max() / direct.abs().max()) < 1e-6
+    assert dm.fit_method() == "direct" and dm.fit_flop("lattice") < dm.fit_flop("direct")

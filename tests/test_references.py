@@ -10,7 +10,7 @@ import pytest
 import torch
 from conftest import load_run
 
-from aotorch.references import ReferenceRows, fitting_gram
+from aotorch.references import ReferenceRows
 from aotorch.run import build_system, run_experiment
 
 T4 = ["telescope.name=t4", "telescope.diameter=4.0", "telescope.n_subaps=8", "telescope.pixels_per_subap=10",
@@ -35,7 +35,7 @@ def dense_dm(plant) -> np.ndarray:
 def test_separable_gram_equals_the_dense_product(plant_and_frames):
     plant, _ = plant_and_frames
     n_p = dense_dm(plant)
-    gram, s = fitting_gram(plant)
+    gram, s = plant.dm.pupil_gram()
     np.testing.assert_allclose(gram.numpy(), n_p.T @ n_p, rtol=1e-12, atol=1e-12 * np.abs(n_p.T @ n_p).max())
     np.testing.assert_allclose(s.numpy(), n_p.sum(axis=0), rtol=1e-12)
 
