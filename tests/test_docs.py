@@ -1,4 +1,4 @@
-"""docs/*.md run as written, as the README does (tests/test_readme.py): every unmarked ```python, ```bash and
+"""README.md and docs/*.md run as written: every unmarked ```python, ```bash and
 ```console block executes and prints the numbers written next to it; marked blocks are long experiments with
 their wall time, or run by the file they name. Every relative link and image path of README.md and docs/*.md
 exists, anchors included, and the public API page lists what ``aotorch`` exports. The convention:
@@ -48,13 +48,13 @@ def test_the_public_api_page_lists_the_exports():
     assert listed == set(aotorch.__all__)
 
 
-RUNNABLE = [b for b in BLOCKS if b.runs]
+RUNNABLE = [b for b in parse(REPO / "README.md")[0] + BLOCKS if b.runs]       # the README's and the docs'
 
 
 @pytest.fixture(scope="module")
 def outcomes(tmp_path_factory):
     """Every runnable block run once, two at a time (tests/test_figures.py does the same with its sweeps)."""
-    return run_blocks(RUNNABLE, tmp_path_factory.mktemp("docs_blocks"))
+    return run_blocks(RUNNABLE, tmp_path_factory.mktemp("blocks"))
 
 
 @pytest.mark.parametrize("block", RUNNABLE, ids=lambda b: b.name)

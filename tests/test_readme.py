@@ -1,10 +1,9 @@
-"""The README runs as written: every ```python, ```bash and ```console block that carries no marker executes and
-prints the numbers written next to it (the Quick start's coherent energies among them), the set-up commands are
-the CI's, and the README stays a front door. The convention: tests/docblocks.py and docs/contributing.md."""
+"""The README follows the block convention (its unmarked ```python, ```bash and ```console blocks, the Quick
+start's coherent energies among them, are run with the docs' by tests/test_docs.py), the set-up commands are the
+CI's, and the README stays a front door. The convention: tests/docblocks.py and docs/contributing.md."""
 from __future__ import annotations
 
-import pytest
-from docblocks import REPO, link_problems, parse, run_blocks
+from docblocks import REPO, link_problems, parse
 
 README = REPO / "README.md"
 BLOCKS, PROBLEMS = parse(README)
@@ -35,18 +34,3 @@ def test_the_setup_commands_are_run_by_the_ci():
     commands = [c for b in setup for c, _ in b.commands()]
     assert "pip install torch==2.13.0 && pip install -e . && python -m aotorch" in commands
     assert "pip install torch==2.13.0 && pip install -e '.[test]' && python -m pytest -q" in commands
-
-
-RUNNABLE = [b for b in BLOCKS if b.runs]
-
-
-@pytest.fixture(scope="module")
-def outcomes(tmp_path_factory):
-    """Every runnable block run once, two at a time (tests/test_figures.py does the same with its sweeps)."""
-    return run_blocks(RUNNABLE, tmp_path_factory.mktemp("readme_blocks"))
-
-
-@pytest.mark.parametrize("block", RUNNABLE, ids=lambda b: b.name)
-def test_readme_block_runs_and_prints_its_numbers(outcomes, block):
-    problem = outcomes[block.name]
-    assert problem is None, problem
