@@ -127,13 +127,13 @@ def test_memory_estimate_is_the_laws_method(toy, cache_dir):
 
 
 def test_geometry_is_drawn_with_the_laws_overlay(toy, cache_dir, tmp_path, monkeypatch):
-    drawn = {}
-    monkeypatch.setattr(figures, "geometry_figure", lambda *args: drawn.setdefault("args", args))
-    monkeypatch.setattr(figures, "save", lambda fig, stem: [f"{stem}.png", f"{stem}.svg"])
+    drawn, real = {}, figures.geometry_figure          # the real figure, its arguments recorded on the way
+    monkeypatch.setattr(figures, "geometry_figure", lambda *args: drawn.setdefault("args", args) and real(*args))
     run = run_of(cache_dir, "toy", "sim.steps=0", gain=0.4)
     geometry = build_system(run).plant.geometry
     paths = draw_geometry(run, geometry, str(tmp_path))
     assert paths == [str(tmp_path / "geometry.png"), str(tmp_path / "geometry.svg")]
+    assert all((tmp_path / name).stat().st_size > 0 for name in ("geometry.png", "geometry.svg"))
     g, decompositions, margin, title = drawn["args"]
     assert g is geometry and tuple(decompositions) == () and margin == 0
     assert title == (f"8m: {geometry.n_subaps} x {geometry.n_subaps} subapertures ({geometry.n_valid_subaps} valid), "
