@@ -42,6 +42,12 @@ class DeformableMirror:
         grid = grid.reshape(*u.shape[:-1], na, na)
         return self.h1d.T @ grid @ self.h1d
 
+    def adjoint(self, phase: torch.Tensor) -> torch.Tensor:
+        """N^T phase, the transpose of :meth:`surface`: [..., n_pix, n_pix] -> [..., n_act], H phase H^T at the valid
+        actuators, in the dtype and on the device of ``phase`` (the influence functions cast to them)."""
+        h = self.h1d.to(phase.device, phase.dtype)
+        return (h @ phase @ h.T).flatten(-2)[..., self.actuator_index.to(phase.device)]
+
     def influence_at_actuators(self) -> torch.Tensor:
         """M_a [n_act, n_act], M_a[a, b] = h(x_a - x_b): the DM surface at the actuator positions."""
         rc = torch.as_tensor(self.geometry.actuator_rc, device=self.device, dtype=self.dtype)
@@ -79,7 +85,7 @@ class DeformableMirror:
         full = q @ mask @ q.T                                                    # [(r, r'), (c, c')]
         rc = torch.as_tensor(g.actuator_rc)
         r, c = rc[:, 0], rc[:, 1]
-        return full[(r[:, None] * n_a + r[None, :]), (c[:, None] * n_a + c[None, :])], (h @ mask @ h.T)[r, c]
+        return full[(r[:, None] * n_a + r[None, :]), (c[:, None] * n_a + c[None, :])], self.adjoint(mask)
 
     def fit_method(self, method: str = "auto") -> str:
         """The evaluation of :meth:`minimum_variance_fit`: ``direct`` up to 1000 actuators, else ``lattice``."""
@@ -164,13 +170,11 @@ class DeformableMirror:
         offsets = torch.arange(-n, n + 1, dtype=torch.float64) + 0.5                 # pixel centre - corner
         table = torch.as_tensor(von_karman_covariance(g.pixel_scale * torch.hypot(offsets[:, None],
                                                                                    offsets[None, :]).numpy(), 1.0, L0))
-        h = self.h1d.to("cpu", torch.float64)                                        # [n_a, n_pix]
         mask = torch.as_tensor(g.pupil, dtype=torch.float64)
-        rc = torch.as_tensor(g.actuator_rc)
         cross = torch.empty(g.n_actuators, g.n_actuators, dtype=torch.float64)
-        for a, (r, c) in enumerate(rc.tolist()):
+        for a, (r, c) in enumerate(g.actuator_rc.tolist()):
             crop = table[n - r * q:2 * n - r * q, n - c * q:2 * n - c * q]             # B(x_p - x_a) [n_pix, n_pix]
-            cross[:, a] = (h @ (mask * crop) @ h.T)[rc[:, 0], rc[:, 1]]
+            cross[:, a] = self.adjoint(mask * crop)                                   # N_P^T Sigma_pa[:, a]
         return cross
 
     def interaction_matrix(self, wfs, chunk: int = 128) -> torch.Tensor:

@@ -70,10 +70,10 @@ def minimum_variance_fit_bytes(s: Sizes, chunk: int = 8192) -> int:
 def reference_bytes(s: Sizes, steps: int, element: int) -> int:
     """The reference rows (:mod:`aotorch.references`): the separable Gram [n_a^2, n_a^2] and its factor
     Q [n_a^2, n_pix] (float64, n_a = n_subaps + 1), G, its eigenvectors and the projector [n_act^2] (float64), the
-    two DM fits, the minimum-variance fit's build and three series of ``steps``."""
+    two DM fits and three series of ``steps`` (the minimum-variance fit's build: :func:`run_estimate`)."""
     n_a2 = (s.n_subaps + 1) ** 2
     return 8 * (n_a2 ** 2 + 2 * n_a2 * s.n_pix + 4 * s.n_act ** 2) + 2 * element * s.n_act ** 2 \
-        + minimum_variance_fit_bytes(s) + 3 * element * steps
+        + 3 * element * steps
 
 
 def series_bytes(steps: int, element: int, log_interval: int, estimates: int) -> int:
@@ -102,8 +102,11 @@ def run_estimate(run) -> list[tuple[str, str, int]]:
     from .controllers import CONTROLLERS
 
     law = CONTROLLERS[run.controller.name].cls
-    if law.needs_model and run.dm.fit == "minimum_variance":     # the laws on the turbulence model command by F
+    # built once for the laws on the turbulence model (they command by F) and for the reference rows
+    if law.needs_model and run.dm.fit == "minimum_variance":
         out.append(("dm.fit", "the minimum-variance DM fit", minimum_variance_fit_bytes(s)))
+    elif sim.reference_interval:
+        out.append(("sim.reference_interval", "the minimum-variance DM fit", minimum_variance_fit_bytes(s)))
     return out + law.memory_bytes(run, s, element)
 
 

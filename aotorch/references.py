@@ -54,8 +54,6 @@ class ReferenceRows:
         keep = lam > 1e-12 * lam.max()
         self.projector = ((v[:, keep] / lam[keep]) @ v[:, keep].T).to(dev, dt)   # G^+ [n_act, n_act]
         self.mask = torch.as_tensor(plant.geometry.pupil, device=dev, dtype=dt)
-        self.h = plant.dm.h1d.to(dev, dt)
-        self.rc = torch.as_tensor(plant.geometry.actuator_rc, device=dev)
         self.sigma2 = {row: torch.full((steps,), math.nan, device=dev, dtype=dt) for row in ROWS}
 
     def _residual(self, phi: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -69,7 +67,7 @@ class ReferenceRows:
         for row, fit in self.fits.items():
             self.sigma2[row][k] = self._residual(phi, fit @ a)
         inside = self.mask * (phi - phi.flatten()[self.plant.pupil_index].mean())  # Pi phi_P, 0 outside P
-        b = (self.h @ inside @ self.h.T)[self.rc[:, 0], self.rc[:, 1]]            # N_P^T Pi phi_P [n_act]
+        b = self.plant.dm.adjoint(inside)                                          # N_P^T Pi phi_P [n_act]
         self.sigma2["fitting_limit"][k] = self._residual(phi, self.projector @ b)
 
     def summary(self, burn_in: int) -> dict[str, float]:

@@ -45,11 +45,9 @@ def arguments_of(group: str, schema: Any, field: str | None = None):
     naming ``<group>.<argument>``; any other ValueError names ``<group>.<field>`` (or the group)."""
     try:
         yield
-    except ArgumentError as err:
-        if err.argument in {f.name for f in dataclasses.fields(schema)}:
-            raise ConfigError(f"{group}.{err.argument}: {err.detail}") from None
-        raise ConfigError(f"{group}{'.' + field if field else ''}: {err}") from None
     except ValueError as err:
+        if isinstance(err, ArgumentError) and err.argument in {f.name for f in dataclasses.fields(schema)}:
+            raise ConfigError(f"{group}.{err.argument}: {err.detail}") from None
         raise ConfigError(f"{group}{'.' + field if field else ''}: {err}") from None
 
 
