@@ -42,7 +42,7 @@ def _pixel_velocity(step_px: float, direction_deg: float) -> tuple[float, float]
     return tuple(0.0 if abs(c) < 1e-12 else step_px * c for c in (math.sin(theta), math.cos(theta)))
 
 
-def _extrusion_stencil(size: int) -> np.ndarray:
+def extrusion_stencil(size: int) -> np.ndarray:
     """Stencil (u, v) [s, 2] of a new line of ``size`` pixels: u >= 1 lines back, v along the edge.
 
     The two nearest lines in full, then lines u = 1 + 2^k (k >= 1, u < size)
@@ -60,7 +60,7 @@ def _extrusion_stencil(size: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _extrusion_operators(size: int, pixel_scale: float, L0: float):
+def extrusion_operators(size: int, pixel_scale: float, L0: float):
     r"""Stencil and extrusion matrices of a new line of ``size`` pixels, at r0 = 1 m.
 
     .. math::
@@ -69,7 +69,7 @@ def _extrusion_operators(size: int, pixel_scale: float, L0: float):
         B = \mathrm{chol}(C_{XX} - W^T W)\ [M, M]
 
     i.e. A = C_XZ C_ZZ^{-1} and B B^T = C_XX - A C_ZX, for X the new line
-    (u = 0, v = 0..M-1) and Z the stencil of :func:`_extrusion_stencil`.
+    (u = 0, v = 0..M-1) and Z the stencil of :func:`extrusion_stencil`.
     Every covariance is a lookup in a table of B(pixel_scale * hypot(du, dv))
     over the few line offsets du that occur and all dv, so only about
     (number of stencil lines)^2 / 2 x M Bessel functions are evaluated.
@@ -79,7 +79,7 @@ def _extrusion_operators(size: int, pixel_scale: float, L0: float):
     -------
     stencil [s, 2] (int64 numpy), A [M, s] and B [M, M] (float64, CPU).
     """
-    stencil = _extrusion_stencil(size)
+    stencil = extrusion_stencil(size)
     points = np.concatenate([np.stack([np.zeros(size, dtype=np.int64), np.arange(size)], axis=1), stencil])
     lines, line_of = np.unique(points[:, 0], return_inverse=True)
     offsets, offset_of = np.unique(np.abs(lines[:, None] - lines[None, :]), return_inverse=True)
@@ -145,7 +145,7 @@ def atmosphere_bytes(n_pix: int, n_layers: int, dtype: torch.dtype = torch.float
     size = _layer_size(integer("n_pix", n_pix, 1), oversample)
     n_layers = integer("n_layers", n_layers, 1)
     e = torch.empty(0, dtype=dtype).element_size()
-    s = len(_extrusion_stencil(size))
+    s = len(extrusion_stencil(size))
     kept = n_layers * (4 * size + _NOISE_BLOCK) * size * e + (size * s + size * size) * e + 4 * 8 * s
     if not transients:
         return kept
@@ -267,7 +267,7 @@ class FrozenFlowAtmosphere:
 
     with X [M] the new line, Z [s] the stored stencil pixels and the C blocks
     the Von Karman covariance (:func:`von_karman_covariance`) between them.
-    The stencil (Assémat's shape, :func:`_extrusion_stencil`) holds the two
+    The stencil (Assémat's shape, :func:`extrusion_stencil`) holds the two
     lines next to the new one in full and, u = 1 + 2^k lines back (k >= 1,
     up to M - 1), one pixel in ``_FAR_SPACING`` * 2^k and the last: s ~ 2.5 M.
     A and B depend only on (pixel scale, M, L0), B scales as
@@ -356,7 +356,7 @@ class FrozenFlowAtmosphere:
         self._velocity = [_pixel_velocity(v * self.dt / self.pixel_scale, d)
                           for v, d in zip(self.layers.speeds, self.layers.directions)]
         self._weights = [math.sqrt(c) for c in self.layers.fractions]
-        stencil, a, b = _extrusion_operators(self.size, self.pixel_scale, self.L0)
+        stencil, a, b = extrusion_operators(self.size, self.pixel_scale, self.L0)
         self._a = a.to(device=self.device, dtype=dtype)
         self._b = (b * self._r0 ** (-5.0 / 6.0)).to(device=self.device, dtype=dtype)
         self._stencil = {key: flat.to(self.device) for key, flat in _stencil_flat_indices(stencil, self.size).items()}

@@ -26,6 +26,7 @@ from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBase
 from .arguments import ArgumentError
 from .cache import USER_CACHE, USER_CACHE_DOC
 from .controllers import CONTROLLERS
+from .controllers.layered import layered_form
 from .estimation.models import DRIVING_NOISE
 from .estimation.samplers import SAMPLER_METHODS
 from .schema import ConfigError, bounded, check_ranges, described, field_docs, one_of, validate
@@ -154,17 +155,32 @@ class DMConfig:
 
 @dataclass
 class ModelConfig:
-    """``model=frozen_flow|ar1``: the turbulence model the KF, ETKF and LETKF share (built once per run)."""
+    """``model=frozen_flow|ar1|layered``: the turbulence model the KF, ETKF and LETKF share (built once per run;
+    layered: the ensemble laws only)."""
 
-    driving_noise: str = one_of("frozen_flow", DRIVING_NOISE, doc="Q: the paper's ar1 or frozen_flow increments")
+    driving_noise: str = one_of("frozen_flow", DRIVING_NOISE, doc="the paper's ar1 or frozen_flow random walk, or "
+                                                                 "the predictive layered frozen-flow state")
     ar1: float = bounded(0.999, 0, 1, lo_open=True, hi_open=True, doc="AR1 coefficient a")
     horizon: int = bounded(20, 1, 100_000, doc="frozen_flow: frames whose increments Q matches")
     sampler: str = one_of("auto", SAMPLER_METHODS, doc="exact sampler of Sigma_phi and Q (same covariance)")
+    oversample: int = bounded(2, 1, 16, doc="layered: grid cells per actuator pitch")
+    margin: int = bounded(4, 4, 1000, doc="layered: grid cells beyond the actuator grid on every side")
+    boiling: float = bounded(0.0, 0, 1, hi_open=True, doc="layered: fraction of a layer's variance renewed per frame")
 
     def check(self, run) -> list[tuple[str, str]]:
         if not CONTROLLERS[run.controller.name].cls.needs_model:
             return []                      # a law without a turbulence model never builds it
         atm = run.atmosphere
+        if self.driving_noise == "layered":
+            ensemble = [name for name, law in CONTROLLERS.items() if layered_form(law.cls) is not None]
+            if layered_form(CONTROLLERS[run.controller.name].cls) is None:
+                return [("model.driving_noise", f"layered runs on the ensemble laws ({', '.join(ensemble)}), not "
+                                                f"on controller={run.controller.name}")]
+            cells = run.telescope.diameter / run.telescope.n_subaps / self.oversample
+            fastest = max((v for v, f in zip(atm.speeds, atm.fractions)), default=0.0) * atm.dt / cells
+            if fastest >= self.margin - 1:
+                return [("model.margin", f"must exceed 1 + the fastest layer's move per frame, {fastest:.3g} "
+                                         f"cells (model.oversample = {self.oversample}), got {self.margin}")]
         if self.driving_noise == "frozen_flow" and not atm.prior().layers.moving:
             return [("model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a "
                                             "fraction > 0); a static atmosphere has Q = 0: use model=ar1")]

@@ -80,7 +80,7 @@ def build_turbulence_model(run: RunConfig, plant: Plant) -> TurbulenceModel:
     m = run.model
     with arguments_of("model", m):
         return build_model(m.driving_noise, plant.geometry, run.atmosphere.prior(), m.ar1, m.horizon, plant.device,
-                           plant.dtype, m.sampler)
+                           plant.dtype, m.sampler, oversample=m.oversample, margin=m.margin, boiling=m.boiling)
 
 
 def build_profiler(run: RunConfig, system: System):

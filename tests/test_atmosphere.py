@@ -24,7 +24,7 @@ import scipy.integrate
 import scipy.special
 import torch
 
-from aotorch.atmosphere import FrozenFlowAtmosphere, _extrusion_operators, atmosphere_bytes
+from aotorch.atmosphere import FrozenFlowAtmosphere, atmosphere_bytes, extrusion_operators
 from aotorch.screens import _screen_spectrum, fft_size, von_karman_screens
 from aotorch.turbulence import (
     piston_removed_variance,
@@ -347,7 +347,7 @@ def extruded_stationary_covariance(n, dx, lines):
     the exact Von Karman covariance of the M x M grid; row 0 is the front.
     """
     size = n + 2
-    stencil, a, b = _extrusion_operators(size, dx, L0)
+    stencil, a, b = extrusion_operators(size, dx, L0)
     a, bb = a.numpy(), (b @ b.T).numpy() * R0 ** (-5 / 3)
     zi, zj = stencil[:, 0] - 1, stencil[:, 1]
     i, j = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")

@@ -12,6 +12,7 @@ from .base import Controller
 from .etkf import ETKF, ETKFConfig
 from .integrator import Integrator, IntegratorConfig
 from .kalman import KalmanFilter, KFConfig
+from .layered import layered_form
 from .letkf import LETKF, LETKFConfig
 from .none import OpenLoop, OpenLoopConfig
 
@@ -43,5 +44,10 @@ def build_controller(plant, cfg: Any, *, model=None, seed: int = 0) -> Controlle
     if law.cls.needs_model:
         if model is None:
             raise ValueError(f"model: the {cfg.name} law needs the run's turbulence model")
-        return law.cls(plant, cfg, model=model, seed=seed)
+        cls = law.cls
+        if getattr(model, "layered", False):
+            cls = layered_form(cls)
+            if cls is None:
+                raise ValueError(f"model: the {cfg.name} law has no form on the layered state")
+        return cls(plant, cfg, model=model, seed=seed)
     return law.cls(plant, cfg, seed=seed)

@@ -185,7 +185,7 @@ class ETKF(Controller):
         prev = self.model.sigma.sample(self.m, self.generator, math.sqrt(self.model.scale))
         self.forecast = self.forecast_from(prev)
         self.pol.reset()
-        self.spread0 = float(self.forecast.X[: self.n_act].std(dim=1).mean())
+        self.spread0 = float(self.spread())
         self.k = 0
         self._innovation = None             # (y_pol, HX) of the last analysis, for scalars()
 
@@ -294,6 +294,10 @@ class ETKF(Controller):
 
     # ------------------------------------------------------------------------------------------- monitoring
 
+    def spread(self) -> torch.Tensor:
+        """The forecast's mean member standard deviation of phi_{k+1} at the actuators (rad; a device scalar)."""
+        return self.forecast.X[: self.n_act].std(dim=1).mean()
+
     def innovation_ratio(self) -> torch.Tensor:
         """RMS innovation of the last analysis over what the ensemble predicts, sqrt(mean var(HX) + R) (1 before
         the first); a device scalar."""
@@ -310,7 +314,7 @@ class ETKF(Controller):
 
     def scalars(self) -> dict:
         X = self.forecast.X
-        spread = X[: self.n_act].std(dim=1).mean()
+        spread = self.spread()
         value = float(spread)
         if not math.isfinite(value) or not bool(torch.isfinite(X).all()):
             raise DivergenceError(f"{self.name}: the ensemble became non-finite by frame {self.k}")

@@ -95,6 +95,7 @@ class LETKF(ETKF):
         valid = state_idx < self.blocks * n
         self.state_gather = torch.where(valid, state_idx, 0)                        # [B, blocks n_max / 2]
         self.scatter_to, self.scatter_from = state_idx[valid], torch.nonzero(valid.flatten()).squeeze(1)
+        self.n_rows = self.blocks * n                                             # rows the analysis returns
         self.domain_rows = tuple(self.blocks * len(a) for d in self.decs for a in d.actuators)
         self.domain_obs = tuple(2 * len(s) for d in self.decs for s in d.subaps)
         self.obs_idx = torch.as_tensor(np.concatenate([o for _, o in pads]), device=dev)
@@ -192,7 +193,7 @@ class LETKF(ETKF):
         partitions each row is the mean of its two analyses."""
         m = Xa_l.shape[-1]
         analysed = Xa_l.reshape(-1, m).index_select(0, self.scatter_from)
-        shape = (self.blocks * self.n_act, m)
+        shape = (self.n_rows, m)
         if len(self.decs) == 1:        # each row lies in exactly one domain
             return Xa_l.new_empty(shape).index_copy_(0, self.scatter_to, analysed)
         return Xa_l.new_zeros(shape).index_add_(0, self.scatter_to, analysed) / len(self.decs)

@@ -28,9 +28,10 @@ import torch
 from ..arguments import ArgumentError
 from ..geometry import Geometry
 from ..turbulence import LayerProfile, TurbulenceParams, TurbulencePrior, von_karman_covariance
+from .layered import LayeredModel
 from .samplers import CirculantSampler, CovarianceFn
 
-DRIVING_NOISE = ("ar1", "frozen_flow")
+DRIVING_NOISE = ("ar1", "frozen_flow", "layered")
 
 
 @dataclass(frozen=True)
@@ -269,10 +270,15 @@ MODELS: dict[str, type[TurbulenceModel]] = {"ar1": AR1Model, "frozen_flow": Froz
 
 
 def build_model(driving_noise: str, geometry: Geometry, prior: TurbulencePrior, ar1: float, horizon: int, device,
-                dtype, sampler: str = "auto") -> TurbulenceModel:
-    """The model ``driving_noise`` (``ar1`` | ``frozen_flow``) for ``prior`` on ``geometry``."""
+                dtype, sampler: str = "auto", *, oversample: int = 2, margin: int = 2,
+                boiling: float = 0.0) -> TurbulenceModel | LayeredModel:
+    """The model ``driving_noise`` (``ar1`` | ``frozen_flow`` | ``layered``) for ``prior`` on ``geometry``;
+    ``oversample``, ``margin`` and ``boiling`` are the layered model's (:class:`LayeredModel`), ``ar1`` and
+    ``horizon`` the random walks'."""
+    if driving_noise == "layered":
+        return LayeredModel(geometry, prior, oversample, margin, boiling, device, dtype, sampler)
     if driving_noise not in MODELS:
-        raise ArgumentError("driving_noise", f"must be one of {', '.join(MODELS)}, got {driving_noise!r}")
+        raise ArgumentError("driving_noise", f"must be one of {', '.join(DRIVING_NOISE)}, got {driving_noise!r}")
     return MODELS[driving_noise](geometry, prior, ar1, horizon, device, dtype, sampler)
 
 

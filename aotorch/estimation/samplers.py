@@ -71,16 +71,28 @@ class CirculantSampler:
 
     def __init__(self, geometry: Geometry, fn: CovarianceFn, L0: float, device, dtype, method: str = "auto",
                  T: int | None = None):
+        self._build(geometry.actuator_rc, geometry.n_subaps + 1, geometry.pitch, fn, L0, device, dtype, method, T)
+
+    @classmethod
+    def on_grid(cls, rc: np.ndarray, pitch: float, fn: CovarianceFn, L0: float, device, dtype,
+                method: str = "auto") -> CirculantSampler:
+        """The same sampler on any points ``rc`` [n, 2] (int row, col) of a square grid of spacing ``pitch`` (m),
+        e.g. every cell of a layer's grid (:class:`aotorch.estimation.layered.LayeredModel`)."""
+        sampler = cls.__new__(cls)
+        sampler._build(np.asarray(rc), int(np.max(rc)) + 1, pitch, fn, L0, device, dtype, method, None)
+        return sampler
+
+    def _build(self, rc, n_side, pitch, fn, L0, device, dtype, method, T) -> None:
         if method not in SAMPLER_METHODS:
             raise ValueError(f"method must be one of {', '.join(SAMPLER_METHODS)}, got {method!r}")
         if T is None:
-            self.T, lam = torus_size(geometry.n_subaps + 1, geometry.pitch, L0, fn)
+            self.T, lam = torus_size(n_side, pitch, L0, fn)
         else:
-            self.T, lam = T, torus_eigenvalues(T, geometry.pitch, fn)
+            self.T, lam = T, torus_eigenvalues(T, pitch, fn)
         self.clipped_fraction = float(np.clip(-lam, 0.0, None).sum() / max(np.abs(lam).sum(), np.finfo(float).tiny))
         lam = np.clip(lam, 0.0, None)
         self._c_emb = np.fft.ifft2(lam).real                       # covariance of the embedding (== c if lam >= 0)
-        self._rc = geometry.actuator_rc
+        self._rc = rc
         real = torch.float64 if dtype == torch.float64 else torch.float32
         self._complex = torch.complex128 if real == torch.float64 else torch.complex64
         self._sqrt_lam_2 = torch.as_tensor(np.sqrt(2 * lam / self.T ** 2), device=device, dtype=real)
@@ -92,7 +104,7 @@ class CirculantSampler:
         self.device, self.dtype = torch.device(device), dtype
         # Cholesky draws cost 2 n_act^2 m flop, the FFT's about 2.5 m T^2 log2(T^2) plus T^2 m / 2 normals: the
         # factor wins on small pupils (up to 16 m, 877 actuators)
-        self.method = method if method != "auto" else ("cholesky" if geometry.n_actuators <= 1000 else "fft")
+        self.method = method if method != "auto" else ("cholesky" if len(rc) <= 1000 else "fft")
         self._chol = None
 
     def covariance(self, dtype: torch.dtype = torch.float64, device="cpu") -> torch.Tensor:

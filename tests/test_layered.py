@@ -1,0 +1,203 @@
+"""The layered frozen-flow model (model=layered) against independent truths: the translated layer, the Von Karman
+covariance, the textbook Kalman update; and its config boundary."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import load_run
+
+from aotorch.controllers.layered import LayeredETKF, LayeredLETKF
+from aotorch.estimation.layered import LayeredModel
+from aotorch.estimation.samplers import CirculantSampler
+from aotorch.geometry import build_geometry
+from aotorch.schema import ConfigError
+from aotorch.turbulence import LayerProfile, TurbulencePrior, von_karman_covariance
+
+F64 = torch.float64
+R0, L0, DT = 0.525, 25.0, 0.002
+
+
+def prior(speeds=(7.5, 12.5, 15.0), directions=(0.0, 90.0, 45.0), fractions=(0.5, 0.17, 0.33)):
+    return TurbulencePrior(R0, L0, LayerProfile(speeds, directions, fractions), DT)
+
+
+@pytest.fixture(scope="module")
+def geom8():
+    return build_geometry(8.0, 16, 10, 0.5)
+
+
+def bilinear(grid: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of grid [N, N] at the points q [n, 2] (row, col; cell units)."""
+    i0 = np.floor(q).astype(int)
+    t = q - i0
+    g = lambda di, dj: grid[i0[:, 0] + di, i0[:, 1] + dj]      # noqa: E731
+    return ((1 - t[:, 0]) * (1 - t[:, 1]) * g(0, 0) + (1 - t[:, 0]) * t[:, 1] * g(0, 1)
+            + t[:, 0] * (1 - t[:, 1]) * g(1, 0) + t[:, 0] * t[:, 1] * g(1, 1))
+
+
+def bilinear_error_variance(t: tuple[float, float], h: float, r0: float) -> float:
+    """E|psi(q) - bilinear(psi)(q)|^2 for a Von Karman field at the offset t (cells) inside a cell of side h:
+    B(0) - 2 sum_i w_i B(|q - c_i|) + sum_ij w_i w_j B(|c_i - c_j|)."""
+    corners = np.array([(0, 0), (0, 1), (1, 0), (1, 1)], float)
+    w = np.array([(1 - t[0]) * (1 - t[1]), (1 - t[0]) * t[1], t[0] * (1 - t[1]), t[0] * t[1]])
+    B = lambda d: von_karman_covariance(h * np.asarray(d), r0, L0)     # noqa: E731
+    q = np.array(t)
+    cross = B(np.hypot(*(corners - q).T))
+    pair = B(np.hypot(*(corners[:, None] - corners[None]).transpose(2, 0, 1)))
+    return float(B(0.0) - 2 * w @ cross + w @ pair @ w)
+
+
+def test_a_layer_carried_1000_frames_is_the_translated_layer(geom8):
+    """One layer moved by the model alone for 1000 frames (S = (10.25, 30.5) cells, both axes, 40 whole-cell
+    moves) and read through the observation operator equals the frame-0 layer read at the translated points to
+    rounding: the whole-cell moves are exact, no diffusion. Against the truly translated layer (a field 4x finer,
+    of which the model holds every 4th point) the error is the bilinear interpolation's at the offset (0.25, 0.5):
+    theory 0.054 rad^2 at h = 0.25 m, r0 = 0.525 m, 2.3 % of the structure function D(h); measured within 2x."""
+    g, M, steps = 2, 40, 1000
+    S = np.array([10.25, 30.5])                                          # cells, (row, col)
+    h = geom8.pitch / g
+    speed, direction = math.hypot(*S) * h / (steps * DT), math.degrees(math.atan2(S[0], S[1]))
+    model = LayeredModel(geom8, prior((speed,), (direction,), (1.0,)), g, M, 0.0, "cpu", F64)
+    N = model.side
+    # the truth: a Von Karman layer on a grid 4x finer, the model's cells every 4th point
+    fine = 4 * (N - 1) + 1
+    rc = np.stack(np.meshgrid(np.arange(fine), np.arange(fine), indexing="ij"), -1).reshape(-1, 2)
+    fn = lambda dy, dx: von_karman_covariance(np.hypot(dy, dx), R0, L0)     # noqa: E731
+    psi = CirculantSampler.on_grid(rc, h / 4, fn, L0, "cpu", F64, "fft")
+    psi = psi.sample(1, torch.Generator().manual_seed(3))[:, 0].reshape(fine, fine).numpy()
+    X0 = psi[::4, ::4].copy()
+    X = torch.as_tensor(X0.reshape(-1, 1).copy())
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(steps):
+        X = model.advance(X, model.draw(1, gen))
+    carried = model.phase(X)[:, 0].numpy()
+    q = M + g * geom8.actuator_rc - S                                     # the frame-0 cells the actuators see
+    assert np.abs(carried - bilinear(X0, q)).max() < 1e-9
+    truth = psi[(4 * q[:, 0]).round().astype(int), (4 * q[:, 1]).round().astype(int)]
+    mse = float(np.mean((carried - truth) ** 2))
+    theory = bilinear_error_variance((0.75, 0.5), h, R0)      # q = i0 + (1 - 0.25, 1 - 0.5) from its lower cell
+    assert 0.5 * theory < mse < 2.0 * theory, (mse, theory)
+
+
+def test_prior_at_the_actuators_is_the_von_karman_covariance(geom8):
+    """Cov(W(0) X) = sum_l c_l Sigma_h[a, a] = B_VK(|x_a - x_b|; r0) (fractions sum to 1) at f = 0, where W reads
+    the cells under the actuators; and with the window moved by a fraction of a cell the interpolation only
+    smooths: its variance stays below B(0)."""
+    model = LayeredModel(geom8, prior(), 2, 4, 0.0, "cpu", F64, "fft")
+    cov = model.sampler.covariance()                                      # [N^2, N^2], r0 = 1 m
+    idx, w = model.interpolation()
+    N2 = model.side ** 2
+    at = [torch.zeros(geom8.n_actuators, N2, dtype=F64) for _ in range(model.n_layers)]
+    for l in range(model.n_layers):
+        sel = (idx // N2) == l
+        rows = torch.arange(geom8.n_actuators)[:, None].expand_as(idx)[sel]
+        at[l].index_put_((rows, idx[sel] % N2), w[sel], accumulate=True)
+    C = sum(c * W @ cov @ W.T for c, W in zip(model.variance, at))
+    xy = geom8.actuator_xy
+    truth = von_karman_covariance(np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)), R0, L0)
+    assert model.sampler.clipped_fraction == 0.0
+    np.testing.assert_allclose(C.numpy(), truth, rtol=1e-9, atol=1e-9 * truth.max())
+    model.shift[:] = 0.5
+    idx, w = model.interpolation()
+    assert torch.allclose(w.sum(1), torch.full((geom8.n_actuators,), float(model.n_layers), dtype=F64))
+
+
+def small_case(members, seed=0):
+    """A 2 m telescope (4 x 4 subapertures), two layers on the actuator-pitch grid: a state of 338 cells."""
+    from aotorch.config import compose, parse_config
+    from aotorch.run import build_run
+    run = parse_config(compose(["telescope.diameter=2", "telescope.n_subaps=4", "telescope.domains_per_side=1",
+                                "atmosphere.speeds=[10,5]", "atmosphere.directions=[0,60]",
+                                "atmosphere.fractions=[0.6,0.4]", "model=layered", "model.oversample=1",
+                                "controller=etkf", f"controller.members={members}", f"sim.seed={seed}",
+                                "sim.cache_dir=null"]))
+    return build_run(run)
+
+
+def kalman_mean(law, X, y):
+    """x_a = x + P H^T (H P H^T + R)^-1 (y - H x) of the analysed cells, P the sample covariance of X."""
+    H = law.plant.fried.dense() @ dense_interpolation(law.model)
+    Xp = X - X.mean(1, keepdim=True)
+    P = Xp @ Xp.T / (X.shape[1] - 1)
+    R = law.r_var * torch.eye(H.shape[0], dtype=F64)
+    gain = P @ H.T @ torch.linalg.inv(H @ P @ H.T + R)
+    return (X.mean(1) + gain @ (y - H @ X.mean(1)))[law.rows]
+
+
+def dense_interpolation(model):
+    idx, w = model.interpolation()
+    W = torch.zeros(idx.shape[0], model.n_state, dtype=F64)
+    W.index_put_((torch.arange(idx.shape[0])[:, None].expand_as(idx), idx), w, accumulate=True)
+    return W
+
+
+def test_layered_etkf_analysis_is_the_kalman_update_of_its_ensemble():
+    """The ETKF's analysis mean of the analysed cells is the textbook Kalman update with the ensemble's own
+    covariance (Hunt et al. 2007: exact for any m), and as m grows it converges to the update with the model's
+    true prior covariance (block diagonal, c_l Sigma_h per layer) for slopes of a state drawn from that prior:
+    relative error 0.78 / 0.22 / 0.12 at m = 250 / 1000 / 4000 with one seed, 0.35 at m = 2000 with this one,
+    about 1 / sqrt(m)."""
+    built = small_case(60)
+    law = built.controller
+    assert isinstance(law, LayeredETKF)
+    y = torch.randn(law.p, generator=torch.Generator().manual_seed(1), dtype=F64)
+    torch.testing.assert_close(law.update(y).mean(1), kalman_mean(law, law.forecast.X, y), rtol=1e-8, atol=1e-8)
+    errors = []
+    for m in (250, 2000):
+        big = small_case(m).controller
+        model = big.model
+        gen = torch.Generator().manual_seed(11)
+        truth = model.initial(1, gen)[:, 0]
+        cov = model.sampler.covariance()
+        P = torch.block_diag(*[c * cov for c in model.variance])
+        H = big.plant.fried.dense() @ dense_interpolation(model)
+        y = H @ truth + math.sqrt(big.r_var) * torch.randn(big.p, generator=gen, dtype=F64)
+        Xm = big.forecast.X.mean(1)
+        R = big.r_var * torch.eye(H.shape[0], dtype=F64)
+        exact = (P @ H.T @ torch.linalg.solve(H @ P @ H.T + R, y - H @ Xm))[big.rows]
+        increment = big.update(y).mean(1) - Xm[big.rows]
+        errors.append(float((increment - exact).norm() / exact.norm()))
+    assert errors[1] < 0.45 and errors[1] < 0.6 * errors[0], errors
+
+
+def test_the_law_sees_the_statistics_never_the_atmosphere():
+    """Tripwire: the layered law and its model hold no reference to the simulator's atmosphere, screens or
+    random stream (only its statistics: r0, L0, the layers, dt)."""
+    built = small_case(8)
+    atm = built.system.atmosphere
+    seen, stack = set(), [built.controller]
+    while stack:
+        obj = stack.pop()
+        if id(obj) in seen or isinstance(obj, (str, bytes, int, float, torch.Tensor, np.ndarray)):
+            continue
+        seen.add(id(obj))
+        assert obj is not atm and obj is not built.system and obj is not getattr(atm, "_layers", None)
+        if isinstance(obj, dict):
+            stack += list(obj.values())
+        elif isinstance(obj, (list, tuple, set)):
+            stack += list(obj)
+        elif hasattr(obj, "__dict__") and not isinstance(obj, type):
+            stack += list(vars(obj).values())
+
+
+def test_letkf_domains_partition_the_analysed_cells(cache_dir):
+    run = load_run(cache_dir, ["model=layered", "controller=letkf", "controller.members=8", "sim.steps=2"])
+    from aotorch.run import build_run
+    law = build_run(run).controller
+    assert isinstance(law, LayeredLETKF)
+    covered = torch.sort(law.scatter_to).values
+    assert torch.equal(covered, torch.arange(len(law.rows)))
+    assert sum(law.domain_rows) == len(law.rows) and law.n_max == max(law.domain_rows)
+
+
+@pytest.mark.parametrize("overrides, field", [
+    (["controller=kf", "model=layered"], "model.driving_noise"),
+    (["controller=letkf", "model=layered", "model.margin=3"], "model.margin"),
+    (["controller=letkf", "model=layered", "model.oversample=8", "atmosphere.speeds=[7.5,12.5,100]"], "model.margin"),
+])
+def test_bad_layered_configs_name_the_field(cache_dir, overrides, field):
+    with pytest.raises(ConfigError, match=rf"^{field}"):
+        load_run(cache_dir, overrides)
