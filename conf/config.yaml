@@ -8,7 +8,7 @@ defaults:
   - atmosphere: paper
   - noise: mid
   - controller: integrator
-  - model: frozen_flow     # the turbulence model of kf / etkf / letkf: frozen_flow | ar1 (the paper's)
+  - model: frozen_flow     # the turbulence model of kf / etkf / letkf: frozen_flow | ar1 (the paper's) | layered (etkf, letkf)
   - profiler: oracle       # how the laws learn r0, wind and noise: oracle (the truth) | estimated (POL slopes)
   - experiment: null
 

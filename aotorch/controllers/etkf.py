@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import torch
 
+from ..estimation.layered import layered_bytes
 from ..linalg import SOLVERS, apply_transform, ensemble_gram, get_workers, square_root
 from ..schema import bounded, described, one_of
 from ..turbulence import TurbulenceParams
@@ -168,8 +169,14 @@ class ETKF(Controller):
         fft = run.model.sampler == "fft" or (run.model.sampler == "auto" and s.n_act > 1000)
         pitch = t.diameter / t.n_subaps
         torus = max(2 * (t.n_subaps + 1), math.ceil(2.5 * run.atmosphere.L0 / pitch)) if fft else None
-        return [("controller.members", f"the ensemble of {c.members} members",
-                 ensemble_bytes(s, c.members, element, local=cls.local_sizes(run), torus=torus))]
+        out = [("controller.members", f"the ensemble of {c.members} members",
+                ensemble_bytes(s, c.members, element, local=cls.local_sizes(run), torus=torus))]
+        mc = run.model
+        if mc.driving_noise == "layered":
+            out.append(("model.oversample", f"the layered ensemble ({len(run.atmosphere.speeds)} layers)",
+                        layered_bytes(t.n_subaps, mc.oversample, mc.margin, len(run.atmosphere.speeds),
+                                      c.members, element)))
+        return out
 
     def set_noise_variance(self, noise_variance: float) -> None:
         """R = (noise_variance + model_noise) I in the analysis (r_inv [p])."""

@@ -6,4 +6,4 @@ transmission_threshold: 0.6   # minimum illuminated fraction of a valid subapert
 domains_per_side: 9      # LETKF partition (paper: 16 m 5x5 -> 25 domains, 40 m 9x9 -> 69 domains)
 domain_margin: 1         # LETKF observation margin in subapertures
 domain_min_actuators: 5  # LETKF: smaller edge domains merge into a neighbour
-dm_fit: interpolate   # preset of dm.fit
+dm_fit: minimum_variance   # preset of dm.fit (the lattice evaluation above 1000 actuators)
