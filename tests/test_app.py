@@ -128,8 +128,10 @@ def jobs() -> dict[str, tuple[str, ...]]:
 
 
 @pytest.fixture(scope="module")
-def app_runs(tmp_path_factory):
-    """name -> (tmp dir of the run, CompletedProcess); the runs go concurrently, one per core."""
+def app_runs(tmp_path_factory, cache_dir):
+    """name -> (tmp dir of the run, CompletedProcess); the runs go concurrently, one per core. The 40 m build
+    writes its offline results to the session's cache, where the README's 40 m block (tests/test_docs.py) reads
+    them, checksums checked, instead of forming the 40 m reconstructor a second time."""
     root = tmp_path_factory.mktemp("app")
 
     def one(item):
@@ -137,7 +139,8 @@ def app_runs(tmp_path_factory):
         tmp = root / name
         tmp.mkdir()
         out_dir = f"hydra.sweep.dir={tmp / 'multi'}" if "-m" in args else f"hydra.run.dir={tmp / 'run'}"
-        cache = [] if any(a.startswith("sim.cache_dir=") for a in args) else [f"sim.cache_dir={tmp / 'cache'}"]
+        own = cache_dir if name == "steps0_40m" else tmp / "cache"
+        cache = [] if any(a.startswith("sim.cache_dir=") for a in args) else [f"sim.cache_dir={own}"]
         cmd = [sys.executable, "-m", "aotorch", *args, out_dir, "sim.progress=false", *cache]
         proc = subprocess.run(cmd, cwd=REPO, env=app_env(), capture_output=True, text=True, timeout=300)
         return name, (tmp, proc)
