@@ -24,6 +24,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from aotorch.logger import RunLogger
 from aotorch.render import diverging_colours, phase_picture
 
+pytestmark = pytest.mark.slow      # four quick sweeps: deselected by default (pyproject addopts)
+
 REPO = Path(__file__).resolve().parent.parent
 QUICK = ("fig2_quick", "fig3_quick", "nonstationary_sweep_quick")
 
