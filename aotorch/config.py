@@ -156,7 +156,7 @@ class DMConfig:
 @dataclass
 class ModelConfig:
     """``model=frozen_flow|ar1|layered``: the turbulence model the KF, ETKF and LETKF share (built once per run;
-    layered: the ensemble laws only)."""
+    layered: kf, etkf and letkf)."""
 
     driving_noise: str = one_of("frozen_flow", DRIVING_NOISE, doc="the paper's ar1 or frozen_flow random walk, or "
                                                                  "the predictive layered frozen-flow state")
@@ -172,10 +172,10 @@ class ModelConfig:
             return []                      # a law without a turbulence model never builds it
         atm = run.atmosphere
         if self.driving_noise == "layered":
-            ensemble = [name for name, law in CONTROLLERS.items() if layered_form(law.cls) is not None]
+            forms = [name for name, law in CONTROLLERS.items() if layered_form(law.cls) is not None]
             if layered_form(CONTROLLERS[run.controller.name].cls) is None:
-                return [("model.driving_noise", f"layered runs on the ensemble laws ({', '.join(ensemble)}), not "
-                                                f"on controller={run.controller.name}")]
+                return [("model.driving_noise", f"layered runs on the laws with a layered form ({', '.join(forms)}), "
+                                                f"not on controller={run.controller.name}")]
             cells = run.telescope.diameter / run.telescope.n_subaps / self.oversample
             fastest = max((v for v, f in zip(atm.speeds, atm.fractions)), default=0.0) * atm.dt / cells
             if fastest >= self.margin - 1:

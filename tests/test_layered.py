@@ -105,15 +105,15 @@ def test_prior_at_the_actuators_is_the_von_karman_covariance(geom8):
     assert torch.allclose(w.sum(1), torch.full((geom8.n_actuators,), float(model.n_layers), dtype=F64))
 
 
-def small_case(members, seed=0):
+def small_case(members, seed=0, controller="etkf", extra=()):
     """A 2 m telescope (4 x 4 subapertures), two layers on the actuator-pitch grid: a state of 338 cells."""
     from aotorch.config import compose, parse_config
     from aotorch.run import build_run
     run = parse_config(compose(["telescope.diameter=2", "telescope.n_subaps=4", "telescope.domains_per_side=1",
                                 "atmosphere.speeds=[10,5]", "atmosphere.directions=[0,60]",
                                 "atmosphere.fractions=[0.6,0.4]", "model=layered", "model.oversample=1",
-                                "controller=etkf", f"controller.members={members}", f"sim.seed={seed}",
-                                "sim.cache_dir=null"]))
+                                f"controller={controller}", f"sim.seed={seed}", "sim.cache_dir=null",
+                                *([f"controller.members={members}"] if members else []), *extra]))
     return build_run(run)
 
 
@@ -163,6 +163,60 @@ def test_layered_etkf_analysis_is_the_kalman_update_of_its_ensemble():
     assert errors[1] < 0.45 and errors[1] < 0.6 * errors[0], errors
 
 
+class _Identity:
+    """A pseudo-open loop that passes the slopes through (the textbook filter below sees the same y)."""
+
+    def __call__(self, y):
+        return y
+
+    def push(self, u):
+        pass
+
+
+def test_layered_kf_is_the_dense_textbook_kalman_filter():
+    """The layered KF (covariance carried by whole-cell moves, update through the Cholesky factor of S) equals the
+    textbook filter with explicit matrices over 60 frames (3 whole-cell moves, boiling 0.01): K = P H^T S^-1,
+    x <- A (x + K (y - H x)), P <- A (I - K H) P A^T + Q, where H_k = D W(f_k) is built dense, A_k is the
+    model's forecast of the identity with no draws, and Q_k = sum_j G_j G_j^T + b / (1 - b) A_k Sigma A_k^T with
+    G_j the forecast of a zero state whose j-th entering line draws the identity (boiling b enters before the
+    moves)."""
+    import copy
+
+    from aotorch.estimation.layered import LayeredNoise
+    built = small_case(None, controller="kf", extra=("model.boiling=0.01",))
+    law = built.controller
+    law.pol = _Identity()
+    model = copy.deepcopy(law.model)                                      # the textbook's copy, same frame
+    n, N = model.n_state, model.side
+    D = law.plant.fried.dense().double()
+    x, P = torch.zeros(n, dtype=F64), model.prior_covariance()
+    b = model.boiling
+    sigma = P.clone()
+    gen = torch.Generator().manual_seed(5)
+    moves = 0
+    for _ in range(60):
+        y = 3.0 * torch.randn(law.p, generator=gen, dtype=F64)
+        law.step(y)
+        H = D @ dense_interpolation(model)
+        K = P @ H.T @ torch.linalg.inv(H @ P @ H.T + law.r_var * torch.eye(law.p, dtype=F64))
+        x, P = x + K @ (y - H @ x), (torch.eye(n, dtype=F64) - K @ H) @ P
+        plan = model.plan()
+        moves += len(plan)
+        zeros = LayeredNoise([torch.zeros(N, n, dtype=F64)] * len(plan), torch.zeros(n, n, dtype=F64) if b else None)
+        A = copy.deepcopy(model).advance(torch.eye(n, dtype=F64), zeros)
+        Q = b / (1 - b) * A @ sigma @ A.T
+        for j in range(len(plan)):
+            lines = [torch.eye(N, dtype=F64) if i == j else torch.zeros(N, N, dtype=F64) for i in range(len(plan))]
+            boil = torch.zeros(n, N, dtype=F64) if b else None
+            G = copy.deepcopy(model).advance(torch.zeros(n, N, dtype=F64), LayeredNoise(lines, boil))
+            Q = Q + G @ G.T
+        model.advance(torch.zeros(n, 1, dtype=F64), LayeredNoise([torch.zeros(N, 1, dtype=F64)] * len(plan), None))
+        x, P = A @ x, A @ P @ A.T + Q
+    assert moves >= 3
+    torch.testing.assert_close(law.x, x, rtol=1e-8, atol=1e-8 * float(x.abs().max()))
+    torch.testing.assert_close(law.P, P, rtol=1e-8, atol=1e-8 * float(P.abs().max()))
+
+
 def test_the_law_sees_the_statistics_never_the_atmosphere():
     """Tripwire: the layered law and its model hold no reference to the simulator's atmosphere, screens or
     random stream (only its statistics: r0, L0, the layers, dt)."""
@@ -194,7 +248,6 @@ def test_letkf_domains_partition_the_analysed_cells(cache_dir):
 
 
 @pytest.mark.parametrize("overrides, field", [
-    (["controller=kf", "model=layered"], "model.driving_noise"),
     (["controller=letkf", "model=layered", "model.margin=3"], "model.margin"),
     (["controller=letkf", "model=layered", "model.oversample=8", "atmosphere.speeds=[7.5,12.5,100]"], "model.margin"),
 ])

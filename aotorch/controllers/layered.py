@@ -21,7 +21,10 @@ import numpy as np
 import scipy.spatial
 import torch
 
+from ..turbulence import TurbulenceParams
+from .base import Controller, PseudoOpenLoop
 from .etkf import ETKF, Forecast
+from .kalman import KalmanFilter
 from .letkf import LETKF
 
 
@@ -147,7 +150,106 @@ class LayeredLETKF(LayeredETKF, LETKF):
         return fractions[self.cell_layer] * c[self.cell_domain].sum(dim=0)
 
 
-LAYERED_FORMS: dict[type, type] = {ETKF: LayeredETKF, LETKF: LayeredLETKF}
+def layered_kf_bytes(n_subaps: int, oversample: int, margin: int, n_layers: int) -> int:
+    """The layered KF's covariance P [n, n], n = L N^2, its transposed copy and the roll's (float64)."""
+    n = n_layers * (oversample * n_subaps + 1 + 2 * margin) ** 2
+    return 8 * 3 * n * n
+
+
+class LayeredKF(Controller):
+    """The Kalman filter on the layered state (``controller=kf model=layered``): the exact reference of the
+    layered ensemble laws, with their timeline and command. The observation operator H_k = D W(f_k) changes
+    every frame (the sub-cell offsets f_l), so the covariance is carried frame by frame, not solved once:
+
+        innovation  d_k = y_pol_k - H_k x_k,   S_k = H_k P_k H_k^T + R,   R = (noise_variance + model_noise) I,
+        update      x_k^a = x_k + P_k H_k^T S_k^-1 d_k,   P_k^a = P_k - P_k H_k^T S_k^-1 H_k P_k,
+        forecast    x_{k+1} = A_k x_k^a,   P_{k+1} = A_k P_k^a A_k^T + Q_k   (LayeredModel.propagate),
+        command     u_k = F W(f_{k+1} + s) x_{k+1},
+
+    from x_0 = 0, P_0 = blockdiag(c_l Sigma_h) (LayeredModel.prior_covariance). H = D W reaches the state
+    through the n_act actuator phases (W P: n_act rows, n_act < p), so the update is a rank-n_act one: with
+    L L^T = S, G = L^-1 D and G^T G = D^T S^-1 D = E diag(lam) E^T, U = diag(lam)^1/2 E^T W P [n_act, n],
+
+        P^a = P - U^T U,   x^a = x + (W P)^T G^T L^-1 d,
+
+    per frame about 2 n^2 n_act flop (n = L N^2: 5043 at 8 m with three layers, 1.2e10 flop) and 3 n^2 float64
+    numbers, which is what confines it to 8 m (and 16 m with fewer cells). The layers and r0 follow the
+    turbulence parameters at once (a profiler's estimate moves the model; P stays)."""
+
+    name = "kf"
+    needs_model = True
+    divergence_hint = "check wfs.noise_variance, controller.model_noise and the layered model (model.*)"
+
+    def __init__(self, plant, cfg, *, model, seed=0):
+        super().__init__(plant, cfg)
+        self.model = model
+        self.D = plant.fried.dense().to(plant.device, torch.float64)              # [p, n_act]
+        self.pol = PseudoOpenLoop(plant)
+        self.reset()
+
+    @classmethod
+    def memory_bytes(cls, run, sizes, element):
+        t, mc = run.telescope, run.model
+        return [("model.oversample", f"the layered KF's covariance ({len(run.atmosphere.speeds)} layers)",
+                 layered_kf_bytes(t.n_subaps, mc.oversample, mc.margin, len(run.atmosphere.speeds)))]
+
+    def set_noise_variance(self, noise_variance: float) -> None:
+        self.r_var = noise_variance + self.cfg.model_noise
+
+    def reset(self) -> None:
+        """x_0 = 0, P_0 = the layered prior, the configured layers and noise."""
+        self.model.reset()
+        self.set_noise_variance(self.plant.noise_variance)
+        dev = self.plant.device
+        self.x = torch.zeros(self.model.n_state, device=dev, dtype=torch.float64)
+        self.P = self.model.prior_covariance().to(dev, torch.float64)
+        self.pol.reset()
+        self.k = 0
+        self.innovation_rms = torch.zeros((), device=dev, dtype=torch.float64)
+        self.predicted_rms = torch.ones((), device=dev, dtype=torch.float64)
+
+    def observe(self, X: torch.Tensor) -> torch.Tensor:
+        """H_k X = D W(f_k) X [p, m] for X [L N^2, m]."""
+        return self.plant.fried.apply(self.model.phase(X))
+
+    def step(self, y: torch.Tensor) -> torch.Tensor:
+        D, phase = self.D, self.model.phase
+        y_pol = self.pol(y).double()
+        V = phase(self.P)                                                          # W P [n_act, n]
+        S = D @ phase(V.T.contiguous()) @ D.T                                      # D W P W^T D^T [p, p]
+        S.diagonal().add_(self.r_var)
+        L = torch.linalg.cholesky(S)
+        G = torch.linalg.solve_triangular(L, D, upper=False)                       # L^-1 D [p, n_act]
+        d = y_pol - D @ phase(self.x)
+        e = torch.linalg.solve_triangular(L, d[:, None], upper=False)[:, 0]        # L^-1 d
+        lam, E = torch.linalg.eigh(G.T @ G)                                        # D^T S^-1 D = E lam E^T
+        U = (lam.clamp(min=0.0).sqrt()[:, None] * E.T) @ V                         # [n_act, n]: U^T U = P H^T S^-1 H P
+        self.x.add_(V.T @ (G.T @ e))
+        self.P.addmm_(U.T, U, alpha=-1.0)
+        self.innovation_rms = d.square().mean().sqrt()
+        self.predicted_rms = S.diagonal().mean().sqrt()
+        self.model.propagate(self.x, self.P)
+        u = self.plant.fit_matrix @ self.prediction()
+        self.pol.push(u)
+        self.k += 1
+        return u
+
+    def prediction(self) -> torch.Tensor:
+        """W(f + s) x: the layers' sum at the actuators in the frame the command acts."""
+        return self.model.phase(self.x, 1.0).to(self.plant.dtype)
+
+    def turbulence_changed(self, params: TurbulenceParams) -> None:
+        self.model.update(params)
+        self.set_noise_variance(params.noise_variance)
+
+    def scalars(self) -> dict:
+        return {"innovation_rms": self.innovation_rms, "innovation_ratio": self.innovation_rms / self.predicted_rms}
+
+    def summary(self) -> dict:
+        return {"model_noise": self.cfg.model_noise, **self.model.summary()}
+
+
+LAYERED_FORMS: dict[type, type] = {ETKF: LayeredETKF, LETKF: LayeredLETKF, KalmanFilter: LayeredKF}
 
 
 def layered_form(cls: type) -> type | None:

@@ -202,18 +202,56 @@ class LayeredModel:
         grid shifted by one cell, the entering line x_new = A z + sqrt(c_l) B xi); f_l += s_l."""
         if noise.boiling is not None:
             X.mul_(math.sqrt(1.0 - self.boiling)).add_(noise.boiling, alpha=math.sqrt(self.boiling))
-        N, m = self.side, X.shape[1]
-        grids = X.view(self.n_layers, N, N, m)
         for (l, axis, toward), xi in zip(self.plan(), noise.lines):
-            grid = grids[l]
-            grid.copy_(torch.roll(grid, toward, dims=axis))
-            flat = grid.view(N * N, m)
-            z = flat.index_select(0, self._z[axis, toward])                           # [s, m]
-            line = torch.addmm(self._A @ z, self._B, xi, alpha=self._amplitude[l])
-            flat.index_copy_(0, self._new[axis, toward], line)
+            self._move(X, l, axis, toward, xi)
+        self._step_shift()
+        return X
+
+    def _move(self, X: torch.Tensor, l: int, axis: int, toward: int, xi: torch.Tensor | None) -> None:
+        """One whole-cell move of layer l's grid in X [L N^2, m] (in place): roll, then the entering line
+        A z (+ sqrt(c_l) B xi)."""
+        N, m = self.side, X.shape[1]
+        grid = X.view(self.n_layers, N, N, m)[l]
+        grid.copy_(torch.roll(grid, toward, dims=axis))
+        flat = grid.view(N * N, m)
+        z = flat.index_select(0, self._z[axis, toward])                               # [s, m]
+        line = self._A @ z if xi is None else torch.addmm(self._A @ z, self._B, xi, alpha=self._amplitude[l])
+        flat.index_copy_(0, self._new[axis, toward], line)
+
+    def _step_shift(self) -> None:
         self.shift = self.shift + self.velocity
         self.shift -= np.floor(self.shift)
-        return X
+
+    def prior_covariance(self) -> torch.Tensor:
+        """blockdiag(c_l Sigma_h) [L N^2, L N^2]: the layers independent, each the Von Karman covariance of its
+        share of r0 on the grid (Sigma_h at r0 = 1 m, h |i - j| apart)."""
+        N, h = self.side, self.spacing
+        rc = np.stack(np.meshgrid(np.arange(N), np.arange(N), indexing="ij"), -1).reshape(-1, 2).astype(float)
+        d = h * np.hypot(rc[:, None, 0] - rc[None, :, 0], rc[:, None, 1] - rc[None, :, 1])
+        unit = torch.as_tensor(von_karman_covariance(d, 1.0, self.prior.L0), device=self.device, dtype=self.dtype)
+        return torch.block_diag(*[c * unit for c in self.variance])
+
+    def propagate(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mean and covariance one frame later, the forecast of a Kalman filter on the layered state:
+
+            x <- A_k x,   P <- A_k P A_k^T + Q_k,
+
+        A_k the frame's whole-cell moves (:meth:`plan`) and boiling, Q_k their draws' covariance: each move
+        M (roll, entering line A z) maps P to M P M^T + c_l B B^T on the line's cells; boiling b maps P to
+        (1 - b) P + b blockdiag(c_l Sigma_h). x [L N^2] and P [L N^2, L N^2] are updated in place; f_l += s_l."""
+        if self.boiling > 0:
+            x.mul_(math.sqrt(1.0 - self.boiling))
+            P.mul_(1.0 - self.boiling).add_(self.prior_covariance(), alpha=self.boiling)
+        BBt = self._B @ self._B.T
+        for l, axis, toward in self.plan():
+            self._move(x[:, None], l, axis, toward, None)
+            self._move(P, l, axis, toward, None)                                     # M P
+            P.copy_(P.T.contiguous())                                                # (M P)^T = P M^T
+            self._move(P, l, axis, toward, None)                                     # M P M^T
+            new = l * self.side ** 2 + self._new[axis, toward]
+            P[new[:, None], new[None, :]] += self.variance[l] * BBt
+        self._step_shift()
+        return x, P
 
     def interpolation(self, ahead: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """W(f + ahead s) as flat cell indices [n_act, 4 L] and weights [n_act, 4 L] (bilinear, per layer): the
