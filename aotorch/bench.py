@@ -36,6 +36,8 @@ from omegaconf import OmegaConf
 from .cache import write_json_atomic
 from .config import compose, parse_config
 from .controllers import CONTROLLERS
+from .controllers.layered import layered_form
+from .estimation.models import DRIVING_NOISE
 from .linalg import (
     SOLVERS,
     analysis_flops,
@@ -55,9 +57,15 @@ from .timing import Stages, sync
 TELESCOPES = ("8m", "16m", "40m")
 
 
-def timed_laws() -> list[str]:
-    """The registered laws that name their stages (the ones the bench times), in the registry's order."""
-    return [name for name, law in CONTROLLERS.items() if law.cls.stages()]
+def timed_laws(model: str = "frozen_flow") -> list[str]:
+    """The registered laws that name their stages on ``model`` (the ones the bench times: on the layered state,
+    the law's layered form), in the registry's order."""
+    out = []
+    for name, law in CONTROLLERS.items():
+        cls = layered_form(law.cls) if model == "layered" else law.cls
+        if cls is not None and cls.stages():
+            out.append(name)
+    return out
 
 
 def _fields(law: str) -> set[str]:
@@ -65,14 +73,15 @@ def _fields(law: str) -> set[str]:
 
 
 def _config(telescope: str, law: str, members: int, device: str, dtype: str, solver: str,
-            domains_per_side: int | None = None) -> dict:
-    """The app's own config (conf/) with the law's schema, each bench setting applied where the schema declares
-    its field: ``members``, ``solver``, divergence checks off (random slopes are not turbulence) and
-    ``domains_per_side`` (None: the telescope's)."""
+            domains_per_side: int | None = None, model: str = "frozen_flow") -> dict:
+    """The app's own config (conf/) with the law's schema and the turbulence ``model`` (conf/model), each bench
+    setting applied where the schema declares its field: ``members``, ``solver``, divergence checks off (random
+    slopes are not turbulence) and ``domains_per_side`` (None: the telescope's)."""
     settings = {"members": members, "solver": solver, "divergence_ratio": 1e30, "collapse_ratio": 0,
                 "domains_per_side": domains_per_side}
-    cfg = OmegaConf.to_container(compose([f"telescope={telescope}", f"sim.device={device}", f"sim.dtype={dtype}",
-                                          "sim.steps=2", "sim.burn_in=0", "sim.progress=false"]), resolve=False)
+    cfg = OmegaConf.to_container(compose([f"telescope={telescope}", f"model={model}", f"sim.device={device}",
+                                          f"sim.dtype={dtype}", "sim.steps=2", "sim.burn_in=0",
+                                          "sim.progress=false"]), resolve=False)
     fields = _fields(law)
     cfg["controller"] = {"name": law, **{k: v for k, v in settings.items() if k in fields and v is not None}}
     return cfg
@@ -122,11 +131,11 @@ def _frame(system, u: torch.Tensor):
 
 
 def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, solver: str, warmup: int,
-              repeats: int, loops: bool, domains_per_side: int | None = None) -> dict:
+              repeats: int, loops: bool, domains_per_side: int | None = None, model: str = "frozen_flow") -> dict:
     """One row: build, step, stages and, for a law with a local problem, the analysis, its kernels, the loops over
     domains, the GEMM rate and the floor (None for a law without one)."""
     t0 = time.perf_counter()
-    built = build_run(parse_config(_config(telescope, law, members, device, dtype, solver, domains_per_side)))
+    built = build_run(parse_config(_config(telescope, law, members, device, dtype, solver, domains_per_side, model)))
     build_s = time.perf_counter() - t0
     system, ctrl = built.system, built.controller
     plant = system.plant
@@ -149,7 +158,8 @@ def bench_law(telescope: str, law: str, members: int, device: str, dtype: str, s
     per_step = stages.per_step(repeats)
     stages_ms = {"simulate frame": statistics.median(frame_ms),
                  **{name: per_step[name] for name in ctrl.stages() if name in per_step}}
-    row = {"telescope": telescope, "law": law, "members": getattr(ctrl.cfg, "members", None), "device": str(dev),
+    row = {"telescope": telescope, "law": law if model == "frozen_flow" else f"{law} ({model})", "model": model,
+           "members": getattr(ctrl.cfg, "members", None), "device": str(dev),
            "dtype": dtype, "solver": getattr(ctrl.cfg, "solver", None), "threads": torch.get_num_threads(),
            "workers": get_workers(), "domains_per_side": getattr(ctrl.cfg, "domains_per_side", None),
            "build_s": build_s, "step_ms": statistics.median(step_ms), "stages_ms": stages_ms,
@@ -257,7 +267,8 @@ def main(argv=None) -> int:
     ap.add_argument("--telescope", default="16m", help=f"comma list of {', '.join(TELESCOPES)} (default 16m)")
     timed = timed_laws()
     ap.add_argument("--laws", default=",".join(timed), help=f"comma list of {', '.join(timed)} (the laws with "
-                    f"stages; default all); the first row is the baseline")
+                    f"stages; with --models layered: {', '.join(timed_laws('layered'))}; default "
+                    f"{', '.join(timed)}); the first row is the baseline")
     ap.add_argument("--members", type=int, default=197, help="ensemble size m (default 197, the paper's)")
     ap.add_argument("--solver", default="eigh", help=f"square root: {', '.join(SOLVERS)} (default eigh)")
     ap.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
@@ -270,15 +281,22 @@ def main(argv=None) -> int:
     ap.add_argument("--no-loops", action="store_true", help="skip the per-domain loops (torch, numpy)")
     ap.add_argument("--domains-per-side", default="", help="comma list of LETKF partitions to time (default: the "
                     "telescope's; e.g. 9,12,16 at 40 m)")
+    ap.add_argument("--models", default="frozen_flow", help="comma list of turbulence models (conf/model: "
+                    "frozen_flow, ar1, layered; default frozen_flow), each timed for every law")
     ap.add_argument("--json", help="write the results to this file (atomically)")
     args = ap.parse_args(argv)
     telescopes = [t for t in args.telescope.split(",") if t]
     laws = [s for s in args.laws.split(",") if s]
+    models = [s for s in args.models.split(",") if s]
     try:
         if not telescopes or any(t not in TELESCOPES for t in telescopes):
             raise ConfigError(f"--telescope: must list {', '.join(TELESCOPES)}, got {args.telescope!r}")
-        if not laws or any(law not in timed for law in laws):
-            raise ConfigError(f"--laws: must list laws with stages ({', '.join(timed)}), got {args.laws!r}")
+        if not models or any(m not in DRIVING_NOISE for m in models):
+            raise ConfigError(f"--models: must list {', '.join(DRIVING_NOISE)}, got {args.models!r}")
+        for model in models:
+            if not laws or any(law not in timed_laws(model) for law in laws):
+                raise ConfigError(f"--laws: must list laws with stages on model {model} "
+                                  f"({', '.join(timed_laws(model))}), got {args.laws!r}")
         if args.solver not in SOLVERS:
             raise ConfigError(f"--solver: must be one of {', '.join(SOLVERS)}, got {args.solver!r}")
         if args.members < 2 or args.repeats < 1 or args.warmup < 0 or any(
@@ -293,15 +311,16 @@ def main(argv=None) -> int:
         set_workers(args.workers or default_threads())
         # the --domains-per-side sweep applies to the laws that have the field
         sweeps = {law: partitions if "domains_per_side" in _fields(law) else [None] for law in laws}
-        configs = len(telescopes) * sum(len(sweep) for sweep in sweeps.values())
+        configs = len(telescopes) * len(models) * sum(len(sweep) for sweep in sweeps.values())
         print(f"aotorch.bench: building and timing {configs} configurations", file=sys.stderr, flush=True)
         rows = []
         for t in telescopes:
-            for law in laws:
-                for d in sweeps[law]:
-                    rows.append(bench_law(t, law, args.members, args.device, args.dtype, args.solver, args.warmup,
-                                          args.repeats, not args.no_loops, d))
-                    print(f"aotorch.bench: {t} {law} {d or ''} done", file=sys.stderr, flush=True)
+            for model in models:
+                for law in laws:
+                    for d in sweeps[law]:
+                        rows.append(bench_law(t, law, args.members, args.device, args.dtype, args.solver,
+                                              args.warmup, args.repeats, not args.no_loops, d, model))
+                        print(f"aotorch.bench: {t} {model} {law} {d or ''} done", file=sys.stderr, flush=True)
     except ConfigError as err:
         print(f"aotorch.bench: error: {err}", file=sys.stderr)
         return 2

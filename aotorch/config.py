@@ -166,6 +166,8 @@ class ModelConfig:
     oversample: int = bounded(2, 1, 16, doc="layered: grid cells per actuator pitch")
     margin: int = bounded(4, 4, 1000, doc="layered: grid cells beyond the actuator grid on every side")
     boiling: float = bounded(0.0, 0, 1, hi_open=True, doc="layered: fraction of a layer's variance renewed per frame")
+    layers: Optional[int] = bounded(None, 1, 1000, doc="layered: the model carries the strongest this many of the "
+                                                       "atmosphere's layers, fractions rescaled (null: all)")
 
     def check(self, run) -> list[tuple[str, str]]:
         if not CONTROLLERS[run.controller.name].cls.needs_model:
@@ -176,6 +178,13 @@ class ModelConfig:
             if layered_form(CONTROLLERS[run.controller.name].cls) is None:
                 return [("model.driving_noise", f"layered runs on the laws with a layered form ({', '.join(forms)}), "
                                                 f"not on controller={run.controller.name}")]
+            if self.layers is not None:
+                if self.layers > len(atm.speeds):
+                    return [("model.layers", f"must be at most the atmosphere's {len(atm.speeds)} layers, got "
+                                             f"{self.layers}")]
+                if run.profiler.name == "estimated" and run.profiler.layers:
+                    return [("model.layers", "the estimated profiler fits every atmosphere layer "
+                                             "(profiler.layers=true): use model.layers=null")]
             cells = run.telescope.diameter / run.telescope.n_subaps / self.oversample
             fastest = max((v for v, f in zip(atm.speeds, atm.fractions)), default=0.0) * atm.dt / cells
             if fastest >= self.margin - 1:

@@ -78,8 +78,11 @@ def build_system(run: RunConfig) -> System:
 def build_turbulence_model(run: RunConfig, plant: Plant) -> TurbulenceModel:
     """The run's shared turbulence model (``model`` group, the configured atmosphere as its prior)."""
     m = run.model
+    prior = run.atmosphere.prior()
+    if m.driving_noise == "layered" and m.layers is not None:
+        prior = dataclasses.replace(prior, layers=prior.layers.strongest(m.layers))
     with arguments_of("model", m):
-        return build_model(m.driving_noise, plant.geometry, run.atmosphere.prior(), m.ar1, m.horizon, plant.device,
+        return build_model(m.driving_noise, plant.geometry, prior, m.ar1, m.horizon, plant.device,
                            plant.dtype, m.sampler, oversample=m.oversample, margin=m.margin, boiling=m.boiling)
 
 

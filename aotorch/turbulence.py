@@ -243,6 +243,16 @@ class LayerProfile:
         """The same layers at speeds w v_l."""
         return LayerProfile(tuple(wind_scale * v for v in self.speeds), self.directions, self.fractions)
 
+    def strongest(self, count: int) -> LayerProfile:
+        """The ``count`` layers of largest Cn2 fraction (in their order; ties: the first), the fractions rescaled to
+        sum 1: what a model that assumes fewer layers than the truth carries (the same total r0)."""
+        if not 1 <= count <= len(self.speeds):
+            raise ArgumentError("layers", f"must be in [1, {len(self.speeds)}] (the profile's layers), got {count}")
+        keep = sorted(sorted(range(len(self.speeds)), key=lambda i: -self.fractions[i])[:count])
+        total = sum(self.fractions[i] for i in keep)
+        return LayerProfile(tuple(self.speeds[i] for i in keep), tuple(self.directions[i] for i in keep),
+                            tuple(self.fractions[i] / total for i in keep))
+
     @property
     def moving(self) -> bool:
         """Whether some layer with a Cn2 fraction > 0 moves (frozen flow then renews the phase)."""

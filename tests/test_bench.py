@@ -30,8 +30,21 @@ def test_bench_rows_and_partitions(tmp_path, capsys):
     assert table.count("| 8m | letkf |") == 4                      # two rows in each of the two tables
 
 
+def test_bench_times_the_layered_state(tmp_path):
+    """--models frozen_flow,layered: one row per model; the layered LETKF's domains hold the cells of three layers
+    (more rows than the actuator state's [phi_k; phi_{k-1}]) and its stages are the LETKF's."""
+    out = tmp_path / "bench.json"
+    assert main(["--telescope", "8m", "--laws", "letkf", "--models", "frozen_flow,layered", "--members", "8",
+                 "--repeats", "1", "--warmup", "0", "--threads", "1", "--no-loops", "--json", str(out)]) == 0
+    flow, layered = json.loads(out.read_text())["rows"]
+    assert (flow["law"], layered["law"]) == ("letkf", "letkf (layered)")
+    assert layered["model"] == "layered" and layered["n_rows"] > flow["n_rows"]
+    assert set(flow["stages_ms"]) == set(layered["stages_ms"])
+
+
 def test_bench_argument_errors(capsys):
-    for argv in (["--domains-per-side", "0"], ["--domains-per-side", "x"], ["--laws", "kf"], ["--members", "1"]):
+    for argv in (["--domains-per-side", "0"], ["--domains-per-side", "x"], ["--laws", "kf"], ["--members", "1"],
+                 ["--models", "layered,foo"], ["--laws", "kf", "--models", "frozen_flow,layered"]):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert err[-1].startswith("aotorch.bench: error: ") and len(err) == 1, err

@@ -249,8 +249,21 @@ def test_letkf_domains_partition_the_analysed_cells(cache_dir):
 
 @pytest.mark.parametrize("overrides, field", [
     (["controller=letkf", "model=layered", "model.margin=3"], "model.margin"),
+    (["controller=kf", "model=layered", "model.layers=4"], "model.layers"),
+    (["controller=kf", "model=layered", "model.layers=2", "profiler=estimated", "profiler.layers=true"],
+     "model.layers"),
     (["controller=letkf", "model=layered", "model.oversample=8", "atmosphere.speeds=[7.5,12.5,100]"], "model.margin"),
 ])
 def test_bad_layered_configs_name_the_field(cache_dir, overrides, field):
     with pytest.raises(ConfigError, match=rf"^{field}"):
         load_run(cache_dir, overrides)
+
+
+def test_a_model_with_fewer_layers_keeps_the_strongest():
+    """model.layers = k: the k largest Cn2 fractions, in the profile's order, rescaled to sum 1 (same total r0)."""
+    profile = LayerProfile((5.0, 10.0, 15.0, 20.0), (0.0, 30.0, 60.0, 90.0), (0.2, 0.4, 0.1, 0.3))
+    two = profile.strongest(2)
+    assert two.speeds == (10.0, 20.0) and two.directions == (30.0, 90.0)
+    assert two.fractions == pytest.approx((0.4 / 0.7, 0.3 / 0.7))
+    with pytest.raises(Exception, match="layers"):
+        profile.strongest(5)

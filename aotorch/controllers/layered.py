@@ -212,9 +212,26 @@ class LayeredKF(Controller):
         """H_k X = D W(f_k) X [p, m] for X [L N^2, m]."""
         return self.plant.fried.apply(self.model.phase(X))
 
+    @classmethod
+    def stages(cls) -> dict[str, tuple[str, ...]]:
+        return {"pol": ("pseudo_open_loop",), "update": ("analysis",), "forecast": ("forecast",),
+                "fit": ("command",)}
+
     def step(self, y: torch.Tensor) -> torch.Tensor:
+        self.analysis(self.pseudo_open_loop(y))
+        self.forecast()
+        u = self.command()
+        self.pol.push(u)
+        self.k += 1
+        return u
+
+    def pseudo_open_loop(self, y: torch.Tensor) -> torch.Tensor:
+        """y_pol = y + S N u_{k-2} [p], in float64."""
+        return self.pol(y).double()
+
+    def analysis(self, y_pol: torch.Tensor) -> None:
+        """x_k^a, P_k^a from x_k, P_k and y_pol [p] (class docstring; in place)."""
         D, phase = self.D, self.model.phase
-        y_pol = self.pol(y).double()
         V = phase(self.P)                                                          # W P [n_act, n]
         S = D @ phase(V.T.contiguous()) @ D.T                                      # D W P W^T D^T [p, p]
         S.diagonal().add_(self.r_var)
@@ -228,11 +245,14 @@ class LayeredKF(Controller):
         self.P.addmm_(U.T, U, alpha=-1.0)
         self.innovation_rms = d.square().mean().sqrt()
         self.predicted_rms = S.diagonal().mean().sqrt()
+
+    def forecast(self) -> None:
+        """x_{k+1}, P_{k+1} (LayeredModel.propagate; in place)."""
         self.model.propagate(self.x, self.P)
-        u = self.plant.fit_matrix @ self.prediction()
-        self.pol.push(u)
-        self.k += 1
-        return u
+
+    def command(self) -> torch.Tensor:
+        """u_k = F W(f + s) x [n_act]."""
+        return self.plant.fit_matrix @ self.prediction()
 
     def prediction(self) -> torch.Tensor:
         """W(f + s) x: the layers' sum at the actuators in the frame the command acts."""

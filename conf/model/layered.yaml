@@ -1,4 +1,4 @@
-# The predictive layered frozen-flow state (aotorch/estimation/layered.py: LayeredModel), for etkf and letkf:
+# The predictive layered frozen-flow state (aotorch/estimation/layered.py: LayeredModel), for kf, etkf and letkf:
 # each configured layer on its own grid, moved by its velocity every frame (exact whole-cell shifts, the entering
 # lines drawn from the layer's Von Karman conditional law), observed and commanded through the sum of the layers.
 driving_noise: layered
