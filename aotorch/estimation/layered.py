@@ -225,11 +225,13 @@ class LayeredModel:
     def prior_covariance(self) -> torch.Tensor:
         """blockdiag(c_l Sigma_h) [L N^2, L N^2]: the layers independent, each the Von Karman covariance of its
         share of r0 on the grid (Sigma_h at r0 = 1 m, h |i - j| apart)."""
-        N, h = self.side, self.spacing
-        rc = np.stack(np.meshgrid(np.arange(N), np.arange(N), indexing="ij"), -1).reshape(-1, 2).astype(float)
-        d = h * np.hypot(rc[:, None, 0] - rc[None, :, 0], rc[:, None, 1] - rc[None, :, 1])
-        unit = torch.as_tensor(von_karman_covariance(d, 1.0, self.prior.L0), device=self.device, dtype=self.dtype)
-        return torch.block_diag(*[c * unit for c in self.variance])
+        if getattr(self, "_unit", None) is None:
+            N, h = self.side, self.spacing
+            rc = np.stack(np.meshgrid(np.arange(N), np.arange(N), indexing="ij"), -1).reshape(-1, 2).astype(float)
+            d = h * np.hypot(rc[:, None, 0] - rc[None, :, 0], rc[:, None, 1] - rc[None, :, 1])
+            self._unit = torch.as_tensor(von_karman_covariance(d, 1.0, self.prior.L0), device=self.device,
+                                         dtype=self.dtype)
+        return torch.block_diag(*[c * self._unit for c in self.variance])
 
     def propagate(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The mean and covariance one frame later, the forecast of a Kalman filter on the layered state:
