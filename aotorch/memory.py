@@ -100,8 +100,11 @@ def run_estimate(run) -> list[tuple[str, str, int]]:
     if sim.reference_interval:
         out.append(("sim.reference_interval", "the reference rows", reference_bytes(s, sim.steps, element)))
     from .controllers import CONTROLLERS
+    from .controllers.layered import layered_form
 
     law = CONTROLLERS[run.controller.name].cls
+    if law.needs_model and run.model.driving_noise == "layered":
+        law = layered_form(law) or law        # the law that runs: its allocations on the layered state
     # built once for the laws on the turbulence model (they command by F) and for the reference rows
     if law.needs_model and run.dm.fit == "minimum_variance":
         out.append(("dm.fit", "the minimum-variance DM fit", minimum_variance_fit_bytes(s)))

@@ -267,3 +267,13 @@ def test_a_model_with_fewer_layers_keeps_the_strongest():
     assert two.fractions == pytest.approx((0.4 / 0.7, 0.3 / 0.7))
     with pytest.raises(Exception, match="layers"):
         profile.strongest(5)
+
+
+def test_memory_estimate_of_the_layered_kf_is_its_covariance(cache_dir):
+    """controller=kf model=layered is estimated as the law that runs: 3 n^2 float64 for n = L N^2 (8 m,
+    oversample 1: n = 3 x 25^2 = 1875), not the random-walk KF's Riccati solve."""
+    from aotorch.memory import run_estimate
+    run = load_run(cache_dir, ["controller=kf", "model=layered", "model.oversample=1", "sim.steps=2"])
+    parts = {what: size for _, what, size in run_estimate(run)}
+    assert parts["the layered KF's covariance (3 layers)"] == 3 * 8 * 1875 ** 2
+    assert "the KF Riccati solve" not in parts
