@@ -21,6 +21,7 @@ import numpy as np
 import scipy.spatial
 import torch
 
+from ..estimation.layered import grid_side
 from ..turbulence import TurbulenceParams
 from .base import Controller, PseudoOpenLoop
 from .etkf import ETKF, Forecast
@@ -152,7 +153,7 @@ class LayeredLETKF(LayeredETKF, LETKF):
 
 def layered_kf_bytes(n_subaps: int, oversample: int, margin: int, n_layers: int) -> int:
     """The layered KF's covariance P [n, n], n = L N^2, its transposed copy and the roll's (float64)."""
-    n = n_layers * (oversample * n_subaps + 1 + 2 * margin) ** 2
+    n = n_layers * grid_side(n_subaps, oversample, margin) ** 2
     return 8 * 3 * n * n
 
 
@@ -207,10 +208,6 @@ class LayeredKF(Controller):
         self.k = 0
         self.innovation_rms = torch.zeros((), device=dev, dtype=torch.float64)
         self.predicted_rms = torch.ones((), device=dev, dtype=torch.float64)
-
-    def observe(self, X: torch.Tensor) -> torch.Tensor:
-        """H_k X = D W(f_k) X [p, m] for X [L N^2, m]."""
-        return self.plant.fried.apply(self.model.phase(X))
 
     @classmethod
     def stages(cls) -> dict[str, tuple[str, ...]]:

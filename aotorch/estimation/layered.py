@@ -104,7 +104,7 @@ class LayeredModel:
         self.oversample, self.margin, self.boiling = int(oversample), int(margin), float(boiling)
         self.device, self.dtype = torch.device(device), dtype
         g, M = self.oversample, self.margin
-        self.side = N = g * geometry.n_subaps + 1 + 2 * M
+        self.side = N = grid_side(geometry.n_subaps, g, M)
         self.spacing = h = geometry.pitch / g
         self.n_layers = len(prior.layers)
         self.n_state = self.n_layers * N * N
@@ -115,6 +115,8 @@ class LayeredModel:
         stencil, A, B = extrusion_operators(N, h, prior.L0)
         self._A = A.to(device=self.device, dtype=dtype)                       # [N, s]
         self._B = B.to(device=self.device, dtype=dtype)                       # [N, N], r0 = 1 m
+        self._BBt = self._B @ self._B.T                                       # an entering line's Q, r0 = 1 m
+        self._unit = None                                                     # Sigma_h, for prior_covariance
         u, v = stencil[:, 0], stencil[:, 1]
         ar = np.arange(N)
         # flat indices within one layer's grid of the stencil z and of the new line, per (axis, toward)
@@ -224,13 +226,10 @@ class LayeredModel:
 
     def prior_covariance(self) -> torch.Tensor:
         """blockdiag(c_l Sigma_h) [L N^2, L N^2]: the layers independent, each the Von Karman covariance of its
-        share of r0 on the grid (Sigma_h at r0 = 1 m, h |i - j| apart)."""
-        if getattr(self, "_unit", None) is None:
-            N, h = self.side, self.spacing
-            rc = np.stack(np.meshgrid(np.arange(N), np.arange(N), indexing="ij"), -1).reshape(-1, 2).astype(float)
-            d = h * np.hypot(rc[:, None, 0] - rc[None, :, 0], rc[:, None, 1] - rc[None, :, 1])
-            self._unit = torch.as_tensor(von_karman_covariance(d, 1.0, self.prior.L0), device=self.device,
-                                         dtype=self.dtype)
+        share of r0 on the grid (Sigma_h at r0 = 1 m, h |i - j| apart: the covariance the grid sampler draws,
+        exact where it clips nothing, ``sampler_clipped_fraction`` in the summary)."""
+        if self._unit is None:                                     # the grid sampler's exact covariance
+            self._unit = self.sampler.covariance(self.dtype, self.device)
         return torch.block_diag(*[c * self._unit for c in self.variance])
 
     def propagate(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -244,14 +243,13 @@ class LayeredModel:
         if self.boiling > 0:
             x.mul_(math.sqrt(1.0 - self.boiling))
             P.mul_(1.0 - self.boiling).add_(self.prior_covariance(), alpha=self.boiling)
-        BBt = self._B @ self._B.T
         for l, axis, toward in self.plan():
             self._move(x[:, None], l, axis, toward, None)
             self._move(P, l, axis, toward, None)                                     # M P
             P.copy_(P.T.contiguous())                                                # (M P)^T = P M^T
             self._move(P, l, axis, toward, None)                                     # M P M^T
             new = l * self.side ** 2 + self._new[axis, toward]
-            P[new[:, None], new[None, :]] += self.variance[l] * BBt
+            P[new[:, None], new[None, :]] += self.variance[l] * self._BBt
         self._step_shift()
         return x, P
 
@@ -303,11 +301,16 @@ class LayeredModel:
         return np.concatenate([l * N * N + one for l in range(self.n_layers)])
 
 
+def grid_side(n_subaps: int, oversample: int, margin: int) -> int:
+    """N = g n_subaps + 1 + 2 M: the cells on a side of a layer's grid (the actuator grid at h = d / g, plus M)."""
+    return oversample * n_subaps + 1 + 2 * margin
+
+
 def layered_bytes(n_subaps: int, oversample: int, margin: int, n_layers: int, members: int, element: int) -> int:
     """The layered ensemble X, its forecast and its transform's temporaries (3 L N^2 m), the grid sampler's draws
     (a complex [m / 2, T, T] per layer, T <= 4 N) and the extrusion operators (N^2 + 3 N^2 per axis)."""
-    N = oversample * n_subaps + 1 + 2 * margin
+    N = grid_side(n_subaps, oversample, margin)
     return element * (3 * n_layers * N * N * members + 4 * N * N) + 16 * members * 16 * N * N // 2
 
 
-__all__ = ["LayeredModel", "LayeredNoise", "layered_bytes"]
+__all__ = ["LayeredModel", "LayeredNoise", "grid_side", "layered_bytes"]
