@@ -237,14 +237,17 @@ class FrozenFlowAtmosphere:
     .. math::
         \phi_k(\mathbf x) = \Big(\frac{r_0(k)}{r_{0,s}}\Big)^{-5/6}
             \sum_l \sqrt{c_l}\; S_l\big(\mathbf x - \mathbf p_l(k)\big),\qquad
-        \mathbf p_l(k) = \mathbf v_l\, \Delta t \sum_{j<k} s(j)
+        \mathbf p_l(k) = \Delta t \sum_{j<k} \mathbf v_l(j)
 
     with :math:`c_l` the Cn2 fractions, :math:`S_l` screens drawn at
-    :math:`r_{0,s}` = the initial ``r0``, :math:`\mathbf v_l = v_l(\cos\theta_l,
+    :math:`r_{0,s}` = the initial ``r0``, :math:`\mathbf v_l(j) = s(j)\, v_l(\cos\theta_l,
     \sin\theta_l)` (``directions_deg`` measured from +x towards +y; the
-    pattern moves along +v), and s(j) the wind scale of frame j.  The
-    position is the running integral of the velocity, so a change of wind
-    never makes the pattern jump.  Sub-pixel positions are read with
+    pattern moves along +v), and s(j) the wind scale of frame j, or, where
+    the schedule changes the layers one by one, the velocity of layer l in
+    its layers of frame j.  The position is the running integral of the
+    velocity, so a change of wind never makes the pattern jump; a layer
+    that turns extrudes its new lines on the edge it now moves towards,
+    conditioned on the stencil stored behind that edge.  Sub-pixel positions are read with
     bilinear interpolation between the four neighbouring pixels.
 
     Streaming (Assémat, Wilson & Gendron 2006, "Method for simulating
@@ -281,8 +284,8 @@ class FrozenFlowAtmosphere:
 
     Non-stationary turbulence: ``schedule`` (:class:`aotorch.turbulence.TurbulenceSchedule`, or a mapping
     with keys at_step, r0, wind_scale, ramp_steps for
-    :meth:`~aotorch.turbulence.TurbulenceSchedule.from_mapping`; None: stationary) gives r0(k) and the wind
-    scale s(k) of each frame.
+    :meth:`~aotorch.turbulence.TurbulenceSchedule.from_mapping`, with the speeds and directions of a per-layer
+    change; None: stationary) gives r0(k) and the wind scale s(k), or the layers, of each frame.
 
     .. note::
         * Extrusion is a Markov approximation: a new line sees the screen
@@ -348,9 +351,15 @@ class FrozenFlowAtmosphere:
 
         self.layers = LayerProfile(speeds, directions_deg, fractions)
         if not isinstance(schedule, TurbulenceSchedule):
-            schedule = TurbulenceSchedule.from_mapping(self._r0, 0.0, schedule)
+            schedule = TurbulenceSchedule.from_mapping(self._r0, 0.0, schedule, self.layers)
         if schedule.initial.r0 != self._r0:
             raise ArgumentError("schedule", f"must start at r0 = {self._r0}, got {schedule.initial.r0}")
+        for params in (schedule.initial, schedule.final):
+            if params.layers is not None and (len(params.layers) != len(self.layers)
+                                              or params.layers.fractions != self.layers.fractions):
+                raise ArgumentError("schedule", f"must change the speeds and directions of the {len(self.layers)} "
+                                                f"layers only (Cn2 fractions {list(self.layers.fractions)}), got "
+                                                f"{params.layers}")
         self.schedule = schedule
 
         self._velocity = [_pixel_velocity(v * self.dt / self.pixel_scale, d)
@@ -378,6 +387,9 @@ class FrozenFlowAtmosphere:
             screen = initial[l, :size, :size].to(device=self.device, dtype=self.dtype)
             self._layers.append(_StreamedLayer(screen, base, toward, noise))
         self._path = 0.0
+        # (row, col) pixels of each layer's move that its configured velocity at the wind scale did not make
+        # (a per-layer change); +0.0 until then, so that the origins are bit for bit those of -v * path
+        self._detour = [[0.0, 0.0] for _ in self._velocity]
         self._k = 0
 
     @property
@@ -397,7 +409,8 @@ class FrozenFlowAtmosphere:
 
     def _window_origins(self):
         """Global (row, col) of each layer's window origin at the current position, [layer][2] floats."""
-        return [(-vy * self._path, -vx * self._path) for vy, vx in self._velocity]
+        return [(-vy * self._path - dy, -vx * self._path - dx) for (vy, vx), (dy, dx) in zip(self._velocity,
+                                                                                              self._detour)]
 
     def _extrude_to(self, origins) -> None:
         """Extrude lines until every window, origin to origin + n_pix (inclusive), is stored."""
@@ -436,5 +449,12 @@ class FrozenFlowAtmosphere:
             along_x = torch.lerp(block[:, :-1], block[:, 1:], ox - ix)
             phi.add_(torch.lerp(along_x[:-1], along_x[1:], oy - iy), alpha=weight * gain)
         self._path += truth.wind_scale
+        if truth.layers is not None:                   # each layer at its own velocity of frame k
+            for l, (speed, direction) in enumerate(zip(truth.layers.speeds, truth.layers.directions)):
+                move = _pixel_velocity(speed * self.dt / self.pixel_scale, direction)
+                for axis in (0, 1):
+                    self._detour[l][axis] += move[axis] - truth.wind_scale * self._velocity[l][axis]
+                    if move[axis] != 0.0:      # the window moves along -v: its new lines enter on that side
+                        self._layers[l].toward[axis] = -int(np.sign(move[axis]))
         self._k = k + 1
         return phi

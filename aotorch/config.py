@@ -70,7 +70,8 @@ class TelescopeConfig:
 
 @dataclass
 class ChangeConfig:
-    """``atmosphere.change``: from frame ``at_step`` r0 and/or the wind speeds change (a ramp over ramp_steps)."""
+    """``atmosphere.change``: from frame ``at_step`` r0, the wind (all speeds scaled, or each layer's speed and
+    direction) and/or the WFS noise change (a ramp over ramp_steps)."""
 
     at_step: Optional[int] = bounded(None, 0, 10**12, doc="first frame of the change (null, with every field "
                                                           "below null: no change)")
@@ -79,6 +80,10 @@ class ChangeConfig:
     ramp_steps: int = bounded(0, 0, 10**12, doc="0: a step; else a linear ramp over this many frames")
     noise_variance: Optional[float] = bounded(None, 0, 10_000, doc="new WFS noise variance (rad^2 per slope; a guide "
                                                                    "star flux change); null: unchanged")
+    speeds: Optional[List[float]] = bounded(None, 0, 200, doc="new wind speed per layer (m/s; one entry per "
+                                                              "atmosphere layer, not with wind_scale); null: unchanged")
+    directions: Optional[List[float]] = bounded(None, -360, 360, doc="new wind direction per layer (deg from +x; one "
+                                                                     "entry per layer); null: unchanged")
 
     def is_set(self) -> bool:
         """Whether any field says a change: the empty change (every field at its default) is no change."""
@@ -87,10 +92,33 @@ class ChangeConfig:
     def check(self, run) -> list[tuple[str, str]]:
         if self.at_step is None:
             return [("atmosphere.change.at_step", "must be set (the first frame of the change) when the change sets "
-                                                  "r0, wind_scale, noise_variance or ramp_steps")]
-        if self.r0 is None and self.wind_scale is None and self.noise_variance is None:
-            return [("atmosphere.change", "sets none of r0, wind_scale, noise_variance")]
+                                                  "r0, wind_scale, noise_variance, speeds, directions or ramp_steps")]
+        if all(v is None for v in (self.r0, self.wind_scale, self.noise_variance, self.speeds, self.directions)):
+            return [("atmosphere.change", "sets none of r0, wind_scale, noise_variance, speeds, directions")]
+        n_layers = len(run.atmosphere.speeds)
+        for name in ("speeds", "directions"):
+            values = getattr(self, name)
+            if values is not None and len(values) != n_layers:
+                return [(f"atmosphere.change.{name}", f"must have one entry per atmosphere layer ({n_layers}), got "
+                                                      f"{len(values)}")]
+        if self.speeds is not None and self.wind_scale is not None:
+            return [("atmosphere.change.speeds", "must be null when atmosphere.change.wind_scale is set (either "
+                                                 "every speed scaled, or each layer's new speed)")]
+        if (self.speeds is not None or self.directions is not None) and run.model.layers is not None \
+                and CONTROLLERS[run.controller.name].cls.needs_model and run.model.driving_noise == "layered":
+            return [("model.layers", "must be null with a per-layer wind change (atmosphere.change.speeds or "
+                                     "directions): the model's layers are the atmosphere's")]
         return []
+
+    def layers(self, configured: LayerProfile) -> Optional[LayerProfile]:
+        """The layers after the change: the configured ones with the new speeds (or their speeds times
+        ``wind_scale``) and directions; None when the change sets neither speeds nor directions (the wind scale
+        alone then moves every layer)."""
+        if self.speeds is None and self.directions is None:
+            return None
+        speeds = self.speeds if self.speeds is not None else configured.scaled(self.wind_scale or 1.0).speeds
+        return LayerProfile(speeds, configured.directions if self.directions is None else self.directions,
+                            configured.fractions)
 
 
 @dataclass
@@ -131,8 +159,12 @@ class AtmosphereConfig:
         c = self.change
         if c is None:
             return TurbulenceSchedule.stationary(self.r0, noise_variance)
-        return TurbulenceSchedule.change(self.r0, noise_variance, c.at_step, new_r0=c.r0, wind_scale=c.wind_scale,
-                                         new_noise_variance=c.noise_variance, ramp_steps=c.ramp_steps)
+        configured = self.prior().layers
+        new_layers = c.layers(configured)                 # a per-layer change holds the wind scale in its speeds
+        return TurbulenceSchedule.change(self.r0, noise_variance, c.at_step, new_r0=c.r0,
+                                         wind_scale=c.wind_scale if new_layers is None else None,
+                                         new_noise_variance=c.noise_variance, ramp_steps=c.ramp_steps,
+                                         layers=configured, new_layers=new_layers)
 
 
 @dataclass
@@ -182,9 +214,10 @@ class ModelConfig:
                 if self.layers > len(atm.speeds):
                     return [("model.layers", f"must be at most the atmosphere's {len(atm.speeds)} layers, got "
                                              f"{self.layers}")]
-                if run.profiler.name == "estimated" and run.profiler.layers:
+                if run.profiler.fits_layers(run):
                     return [("model.layers", "the estimated profiler fits every atmosphere layer "
-                                             "(profiler.layers=true): use model.layers=null")]
+                                             "(profiler.layers, true by default with model=layered): use "
+                                             "model.layers=null or profiler.layers=false")]
             cells = run.telescope.diameter / run.telescope.n_subaps / self.oversample
             fastest = max((v for v, f in zip(atm.speeds, atm.fractions)), default=0.0) * atm.dt / cells
             if fastest >= self.margin - 1:
@@ -207,14 +240,24 @@ class ProfilerConfig:
     warmup: int = bounded(500, 1, 10**9, doc="estimated: frames before the first estimate reaches the law")
     tolerance: float = bounded(0.02, 0, 10, doc="estimated: relative change of an estimate that is reported")
     lags: Optional[int] = bounded(None, 3, 10_000, doc="estimated: largest slope lag (null: from the layer profile)")
-    layers: bool = described(False, doc="estimated: also each layer's speed, direction and Cn2 fraction (lagged "
-                                        "slope-difference maps, SLODAR-like); they replace the configured layers "
-                                        "of model=frozen_flow")
+    layers: Optional[bool] = described(None, doc="estimated: also each layer's speed, direction and Cn2 fraction "
+                                                 "(lagged slope-difference maps, SLODAR-like); they replace the "
+                                                 "configured layers of model=frozen_flow and layered (null: true "
+                                                 "with model=layered, else false)")
     restart: float = bounded(0.15, 0, 10, doc="estimated: change detection, a relative threshold (0: off); when "
                                               "the short window's r0, wind or noise differs from the window's by "
                                               "more, the window forgets the frames before the change")
     restart_window: Optional[int] = bounded(None, 10, 10**6, doc="estimated: forgetting time of the change "
                                                                  "detector's short window (frames; null: window / 5)")
+
+    def fits_layers(self, run) -> bool:
+        """Whether the estimated profiler fits each layer: ``layers``, or (null) whether the run's law carries the
+        layered model, whose forecast moves each layer by its own velocity."""
+        if self.name != "estimated":
+            return False
+        if self.layers is not None:
+            return self.layers
+        return CONTROLLERS[run.controller.name].cls.needs_model and run.model.driving_noise == "layered"
 
     def check(self, run) -> list[tuple[str, str]]:
         if self.restart > 0 and self.restart_window is not None and self.restart_window >= self.window:
@@ -308,6 +351,8 @@ class RunConfig:
         # mistake (mm/s for m/s, kHz for Hz), and would need screens of absurd size
         atm, pitch = self.atmosphere, self.telescope.diameter / self.telescope.n_subaps
         wind = max(atm.speeds, default=0.0) * max(1.0, (change.wind_scale or 1.0) if change else 1.0)
+        if change is not None and change.speeds:
+            wind = max(wind, max(change.speeds))
         if wind * atm.dt > pitch:
             move = f"a layer at {wind:g} m/s moves {wind * atm.dt:.3g} m per {atm.frequency:g} Hz frame, more than a " \
                    f"subaperture ({pitch:.3g} m)"

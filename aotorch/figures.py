@@ -227,6 +227,71 @@ def loss_figure(rows: Sequence[Mapping], reference: str, failed: Sequence[Mappin
     return fig
 
 
+# ------------------------------------------------------------------------------------- E against the noise
+
+NOISE_CURVE_KEYS = ("telescope", "controller", "driving_noise", "members", "profiler")
+# the reference rows of a run (sim.reference_interval): no WFS, no noise, no delay; the same at every noise level
+REFERENCE_ROWS = {"reference_actuator_phase_minimum_variance": "actuator-phase oracle (minimum-variance fit)",
+                  "reference_fitting_limit": "DM fitting limit"}
+
+
+def energy_noise_curves(rows: Sequence[Mapping]) -> dict[tuple, dict[float, dict]]:
+    """{curve: {noise variance: {seed: E}}} of the rows with a coherent energy; a curve is one value of
+    NOISE_CURVE_KEYS (law, model, members, profiler); a seed counts once per point (a rerun, e.g. the one that
+    also wrote the reference rows, does not weigh twice: the first row found wins)."""
+    curves: dict[tuple, dict[float, dict]] = {}
+    for r in rows:
+        if r.get("coherent_energy") is not None and r.get("noise_variance") is not None:
+            key = tuple(r.get(k) for k in NOISE_CURVE_KEYS)
+            point = curves.setdefault(key, {}).setdefault(float(r["noise_variance"]), {})
+            point.setdefault(r.get("seed"), float(r["coherent_energy"]))
+    return curves
+
+
+def reference_levels(rows: Sequence[Mapping]) -> dict[str, float]:
+    """{reference row: its mean over the runs' seeds} (each seed once) for the rows that hold it."""
+    out = {}
+    for key in REFERENCE_ROWS:
+        seeds: dict = {}
+        for r in rows:
+            if r.get(key) is not None:
+                seeds.setdefault(r.get("seed"), float(r[key]))
+        if seeds:
+            out[key] = float(np.mean(list(seeds.values())))
+    return out
+
+
+def energy_noise_figure(rows: Sequence[Mapping]):
+    """E = exp(-sigma^2) against the WFS noise variance (log axis), one curve per law (NOISE_CURVE_KEYS), the mean
+    over seeds with their min-max as error bars, and the reference rows (:data:`REFERENCE_ROWS`, mean over seeds)
+    as horizontal dashed lines. None when no curve has two noise levels."""
+    curves = energy_noise_curves(rows)
+    if not any(len(c) > 1 for c in curves.values()):
+        return None
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    keys = sorted(curves, key=lambda k: tuple(str(v) for v in k))
+    for key, label in zip(keys, curve_labels(keys, NOISE_CURVE_KEYS)):
+        noise = sorted(curves[key])
+        values = [np.array(list(curves[key][x].values())) for x in noise]
+        mean = np.array([v.mean() for v in values])
+        spread = np.array([[mean[i] - v.min(), v.max() - mean[i]] for i, v in enumerate(values)]).T
+        seeds = max(len(v) for v in values)
+        ax.errorbar(noise, mean, yerr=spread, marker="o", capsize=3,
+                    label=label + (f" ({seeds} seeds)" if seeds > 1 else ""))
+    for (key, level), style in zip(reference_levels(rows).items(), ("--", ":")):
+        ax.axhline(level, color="0.3", linestyle=style, linewidth=1.0, label=f"{REFERENCE_ROWS[key]}: {level:.4f}")
+    ax.set_xscale("log")
+    ax.set_xlabel("WFS noise variance (rad^2 per slope)")
+    ax.set_ylabel("coherent energy E = exp(-sigma^2)")
+    telescopes = ", ".join(sorted({str(k[NOISE_CURVE_KEYS.index("telescope")]) for k in keys}))
+    ax.set_title(f"{telescopes}: mean over seeds, bars: min-max; lines: the reference rows", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 # ------------------------------------------------------------------------------------- non-stationary runs
 
 

@@ -11,8 +11,10 @@ unfinished jobs, are listed after the table.
 
 ``--plot`` (needs matplotlib, ``.[plots]``) also writes DIR/report/ (DIR: the first folder given): table.md,
 rows.csv (one row per run and per missing job), loss_vs_members.png / .svg (figures 2 and 3, the failed jobs marked
-at their member counts; when it cannot be drawn, one line says why) and, for runs with ``atmosphere.change``,
-energy_vs_frame.png / .svg (E_k from each run's TensorBoard file, the change marked and named in the title); the
+at their member counts; when it cannot be drawn, one line says why), for runs with ``atmosphere.change``,
+energy_vs_frame.png / .svg (E_k from each run's TensorBoard file, the change marked and named in the title) and,
+for runs at two noise levels or more, energy_vs_noise.png / .svg (E against the WFS noise per law, with the
+reference rows of the runs that have them: ``sim.reference_interval``); the
 figures also go to a TensorBoard file in DIR/report (``tensorboard --logdir runs`` shows them).
 """
 from __future__ import annotations
@@ -150,13 +152,21 @@ def run_label(row: dict) -> str:
 def describe_change(config) -> str:
     """A run's ``atmosphere.change`` in words, from its config (the values before the change: atmosphere.r0,
     wfs.noise_variance): 'r0 0.525 -> 0.35 m, wind x1.5 at frame 1500', 'r0 0.525 -> 0.35 m ramped over frames
-    0-4000', 'noise 0.1 -> 1 rad^2 per slope at frame 1500'."""
-    change = config["atmosphere"]["change"]
+    0-4000', 'noise 0.1 -> 1 rad^2 per slope at frame 1500', 'layer 12.5 m/s at 90 deg -> 18.75 m/s at 180 deg at
+    frame 1500' (each layer whose velocity changes)."""
+    change, atm = config["atmosphere"]["change"], config["atmosphere"]
     what = []
     if change.get("r0") is not None:
-        what.append(f"r0 {config['atmosphere']['r0']:g} -> {change['r0']:g} m")
+        what.append(f"r0 {atm['r0']:g} -> {change['r0']:g} m")
     if change.get("wind_scale") is not None:
         what.append(f"wind x{change['wind_scale']:g}")
+    if change.get("speeds") is not None or change.get("directions") is not None:
+        scale = change.get("wind_scale") or 1.0
+        speeds = change.get("speeds") or [scale * v for v in atm["speeds"]]
+        directions = change.get("directions") or atm["directions"]
+        what += [f"layer {v0:g} m/s at {d0:g} deg -> {v1:g} m/s at {d1:g} deg"
+                 for v0, d0, v1, d1 in zip(atm["speeds"], atm["directions"], speeds, directions)
+                 if (v1, d1) != (scale * v0, d0)]
     if change.get("noise_variance") is not None:
         what.append(f"noise {config['wfs']['noise_variance']:g} -> {change['noise_variance']:g} rad^2 per slope")
     at, ramp = int(change["at_step"]), int(change.get("ramp_steps") or 0)
@@ -240,7 +250,7 @@ def write_report(out_dir: str, text: str, rows: list[dict], missing: list[str], 
     returns the files written."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from .figures import energy_figure, loss_figure, save
+    from .figures import energy_figure, energy_noise_figure, loss_figure, save
 
     os.makedirs(out_dir, exist_ok=True)
     written = [os.path.join(out_dir, "table.md"), os.path.join(out_dir, "rows.csv")]
@@ -248,7 +258,8 @@ def write_report(out_dir: str, text: str, rows: list[dict], missing: list[str], 
         fh.write(text + "\n")
     write_csv(written[1], rows, missing, columns)
     figures = {"loss_vs_members": loss_figure(rows, reference, failed_points(missing)),
-               "energy_vs_frame": energy_figure(energy_traces(rows))}
+               "energy_vs_frame": energy_figure(energy_traces(rows)),
+               "energy_vs_noise": energy_noise_figure(rows)}
     for stale in glob.glob(os.path.join(out_dir, "events.out.tfevents.*")):     # a report run again replaces its own
         os.remove(stale)
     writer = SummaryWriter(log_dir=out_dir)

@@ -95,7 +95,7 @@ def build_profiler(run: RunConfig, system: System):
         estimator = TurbulenceEstimator(plant.geometry, plant.fried, prior, window=p.window, lags=p.lags,
                                         restart=p.restart, restart_window=p.restart_window)
     layers = None
-    if p.layers:
+    if p.fits_layers(run):
         with arguments_of("profiler", p, "layers"):
             layers = LayerVelocityEstimator(plant.geometry, prior, estimator.statistics.forgetting,
                                             plant.fried.device, plant.fried.dtype)

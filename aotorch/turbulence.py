@@ -243,6 +243,22 @@ class LayerProfile:
         """The same layers at speeds w v_l."""
         return LayerProfile(tuple(wind_scale * v for v in self.speeds), self.directions, self.fractions)
 
+    def toward(self, other: LayerProfile, a: float) -> LayerProfile:
+        r"""The layers a fraction ``a`` of the way to ``other`` (the same number of layers): per layer the velocity
+        vector v = (1 - a) v_l + a v'_l (a rotation and a speed change pass through the straight line between the
+        two vectors) and the fraction (1 - a) f_l + a f'_l; ``a`` = 0 gives ``self``, 1 gives ``other``."""
+        if len(other) != len(self):
+            raise ArgumentError("layers", f"must have {len(self)} layers, got {len(other)}")
+        if a <= 0.0:
+            return self
+        if a >= 1.0:
+            return other
+        v = [((1 - a) * x0 + a * x1, (1 - a) * y0 + a * y1)
+             for (x0, y0), (x1, y1) in zip(self.velocities(), other.velocities())]
+        return LayerProfile(tuple(math.hypot(x, y) for x, y in v),
+                            tuple(math.degrees(math.atan2(y, x)) for x, y in v),
+                            tuple((1 - a) * f0 + a * f1 for f0, f1 in zip(self.fractions, other.fractions)))
+
     def strongest(self, count: int) -> LayerProfile:
         """The ``count`` layers of largest Cn2 fraction (in their order; ties: the first), the fractions rescaled to
         sum 1: what a model that assumes fewer layers than the truth carries (the same total r0)."""
@@ -298,8 +314,9 @@ class TurbulencePrior:
 @dataclass(frozen=True)
 class TurbulenceParams:
     """The turbulence at one frame: r0 (m), the wind scale w (every configured speed times w), the WFS noise
-    variance (rad^2 per slope) and ``layers``: the layers themselves where a profiler estimates them (their speeds
-    already scaled), None for the configured layers at the wind scale (:meth:`profile`)."""
+    variance (rad^2 per slope) and ``layers``: the layers themselves where a profiler estimates them or a schedule
+    changes them one by one (their speeds already scaled), None for the configured layers at the wind scale
+    (:meth:`profile`)."""
 
     r0: float
     wind_scale: float
@@ -318,8 +335,9 @@ class TurbulenceSchedule:
 
         q(k) = q_0 + a(k) (q_1 - q_0),   a(k) = [k >= k_0] (n_r = 0),  clip((k - k_0) / n_r, 0, 1) (n_r > 0),
 
-    for q = r0, the wind scale and the noise variance (:func:`ramp_progress`). ``final`` = ``initial``:
-    stationary turbulence."""
+    for q = r0, the wind scale and the noise variance (:func:`ramp_progress`), and, for a change of the layers
+    themselves (``final.layers`` set; ``initial.layers`` then holds the configured ones), each layer's velocity
+    vector and Cn2 fraction (:meth:`LayerProfile.toward`). ``final`` = ``initial``: stationary turbulence."""
 
     initial: TurbulenceParams
     final: TurbulenceParams
@@ -334,36 +352,70 @@ class TurbulenceSchedule:
     @classmethod
     def change(cls, r0: float, noise_variance: float, at_step: int, *, new_r0: float | None = None,
                wind_scale: float | None = None, new_noise_variance: float | None = None,
-               ramp_steps: int = 0) -> TurbulenceSchedule:
-        """From (r0, noise) to (new_r0, wind_scale, new_noise_variance) at frame ``at_step`` (None: unchanged)."""
+               ramp_steps: int = 0, layers: LayerProfile | None = None,
+               new_layers: LayerProfile | None = None) -> TurbulenceSchedule:
+        """From (r0, noise) to (new_r0, wind_scale, new_noise_variance) at frame ``at_step`` (None: unchanged);
+        ``new_layers``: the layers after the change (each layer's own speed and direction), from ``layers``, the
+        configured ones (both needed; not with ``wind_scale``)."""
         initial = cls.stationary(r0, noise_variance).initial
         if wind_scale is not None and (not isinstance(wind_scale, Real) or not math.isfinite(wind_scale)
                                        or wind_scale < 0):
             raise ArgumentError("wind_scale", f"must be >= 0 or None, got {wind_scale!r}")
+        if new_layers is not None:
+            if wind_scale is not None:
+                raise ArgumentError("wind_scale", "must be None when the layers change one by one (new_layers: "
+                                                  "give the new speeds)")
+            for name, value in (("layers", layers), ("new_layers", new_layers)):
+                if not isinstance(value, LayerProfile):
+                    raise ArgumentError(name, f"must be a LayerProfile, got {type(value).__name__}")
+            if len(new_layers) != len(layers):
+                raise ArgumentError("new_layers", f"must have the {len(layers)} configured layers, got "
+                                                  f"{len(new_layers)}")
+            initial = TurbulenceParams(initial.r0, 1.0, initial.noise_variance, layers)
         final = TurbulenceParams(
             initial.r0 if new_r0 is None else positive("r0", new_r0),
             1.0 if wind_scale is None else float(wind_scale),
             initial.noise_variance if new_noise_variance is None else non_negative("noise_variance",
-                                                                                   new_noise_variance))
+                                                                                   new_noise_variance),
+            new_layers)
         return cls(initial, final, integer("at_step", at_step, 0), integer("ramp_steps", ramp_steps, 0))
 
     @classmethod
-    def from_mapping(cls, r0: float, noise_variance: float, change: Mapping | None) -> TurbulenceSchedule:
+    def from_mapping(cls, r0: float, noise_variance: float, change: Mapping | None,
+                     layers: LayerProfile | None = None) -> TurbulenceSchedule:
         """From a change given as a mapping with keys at_step (required), r0, wind_scale, noise_variance,
-        ramp_steps (None or absent: unchanged), e.g. the ``atmosphere.change`` config; None: stationary."""
+        ramp_steps, speeds, directions (None or absent: unchanged; speeds and directions per layer, from the
+        configured ``layers``; directions with a wind_scale: the configured speeds scaled), e.g. the
+        ``atmosphere.change`` config; None: stationary."""
         if change is None:
             return cls.stationary(r0, noise_variance)
         if not isinstance(change, Mapping):
             raise ArgumentError("schedule", f"must be None or a mapping, got {type(change).__name__}")
-        keys = ("at_step", "r0", "wind_scale", "noise_variance", "ramp_steps")
+        keys = ("at_step", "r0", "wind_scale", "noise_variance", "ramp_steps", "speeds", "directions")
         unknown = sorted(set(change) - set(keys))
         if unknown:
             raise ArgumentError("schedule", f"has unknown keys {unknown}; allowed: {keys}")
         if change.get("at_step") is None:
             raise ArgumentError("at_step", "is required (the first frame of the change)")
-        return cls.change(r0, noise_variance, change["at_step"], new_r0=change.get("r0"),
-                          wind_scale=change.get("wind_scale"), new_noise_variance=change.get("noise_variance"),
-                          ramp_steps=change.get("ramp_steps") or 0)
+        new_layers = None
+        if change.get("speeds") is not None or change.get("directions") is not None:
+            if not isinstance(layers, LayerProfile):
+                raise ArgumentError("layers", "must be the configured LayerProfile when the change sets speeds or "
+                                              "directions")
+            speeds, directions = change.get("speeds"), change.get("directions")
+            for name, values in (("speeds", speeds), ("directions", directions)):
+                if values is not None and len(_numbers(name, values)) != len(layers):
+                    raise ArgumentError(name, f"must have one entry per layer ({len(layers)}), got {len(values)}")
+            wind_scale = change.get("wind_scale")
+            if speeds is None:                          # the scale moves into the new layers' speeds
+                speeds, wind_scale = layers.scaled(1.0 if wind_scale is None else wind_scale).speeds, None
+            new_layers = LayerProfile(speeds, layers.directions if directions is None else directions,
+                                      layers.fractions)
+        else:
+            wind_scale = change.get("wind_scale")
+        return cls.change(r0, noise_variance, change["at_step"], new_r0=change.get("r0"), wind_scale=wind_scale,
+                          new_noise_variance=change.get("noise_variance"),
+                          ramp_steps=change.get("ramp_steps") or 0, layers=layers, new_layers=new_layers)
 
     def progress(self, k: int) -> float:
         """a(k) in [0, 1]."""
@@ -372,5 +424,6 @@ class TurbulenceSchedule:
     def at(self, k: int) -> TurbulenceParams:
         """The turbulence in force at frame k."""
         a, i, f = self.progress(k), self.initial, self.final
+        layers = None if f.layers is None else i.layers.toward(f.layers, a)
         return TurbulenceParams(i.r0 + a * (f.r0 - i.r0), i.wind_scale + a * (f.wind_scale - i.wind_scale),
-                                i.noise_variance + a * (f.noise_variance - i.noise_variance))
+                                i.noise_variance + a * (f.noise_variance - i.noise_variance), layers)

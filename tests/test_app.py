@@ -91,6 +91,11 @@ BAD = [
     ("change_nothing", ("atmosphere.change.at_step=10",), "atmosphere.change"),
     ("change_late", ("atmosphere.change={at_step:60,r0:0.3}",), "atmosphere.change.at_step"),
     ("change_below_null", ("atmosphere.change=null", "atmosphere.change.at_step=10"), "atmosphere.change.at_step"),
+    ("change_speeds_per_layer", ("atmosphere.change={at_step:10,speeds:[1.0]}",), "atmosphere.change.speeds"),
+    ("change_speeds_and_scale", ("atmosphere.change={at_step:10,speeds:[1,2,3],wind_scale:2}",),
+     "atmosphere.change.speeds"),
+    ("change_directions_per_layer", ("atmosphere.change={at_step:10,directions:[0,90]}",),
+     "atmosphere.change.directions"),
     # a sweep preset needs -m; a law's field in a sweep over laws gets the hint that works
     ("sweep_without_m", ("experiment=fig2_quick",), "-m"),
     ("law_sweep_field", ("-m", "controller=etkf,letkf", "controller.members=32"), "++controller.members"),

@@ -27,6 +27,8 @@ import torch
 from aotorch.atmosphere import FrozenFlowAtmosphere, atmosphere_bytes, extrusion_operators
 from aotorch.screens import _screen_spectrum, fft_size, von_karman_screens
 from aotorch.turbulence import (
+    LayerProfile,
+    TurbulenceSchedule,
     piston_removed_variance,
     von_karman_covariance,
     von_karman_psd,
@@ -548,6 +550,52 @@ def test_schedule_wind_scale_is_integrated():
     # at the change), frames 10 -> 11 and 20 -> 21 move 1 px.
     for k0, k1 in [(8, 10), (10, 11), (20, 21)]:
         torch.testing.assert_close(phi[k1][:, 1:], phi[k0][:, :-1], rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("turn,dy,dx", [(90, 1, 0), (180, 0, -1), (-45, -1, 1)])
+def test_a_layer_that_turns_moves_along_its_new_velocity(turn, dy, dx):
+    # Layer 0 moves 1 px per frame along +x (25 m/s * 2 ms / 5 cm), then from frame 40 on along its turned
+    # direction (the speed sqrt 2 larger on a diagonal: 1 px per frame on each axis); layer 1 has Cn2 fraction 0
+    # and the wind scale of the second layer would be wrong for it if the change were scalar. Truth: from
+    # frame 40 on, b[y, x] = a[y - j dy, x - j dx] for frame 40 + j against frame 40, new lines entering on the
+    # side the layer now moves from, and the frames before the change those of the atmosphere without it.
+    speed = 25.0 * (math.sqrt(2) if dx and dy else 1.0)
+    base = dict(n_pix=32, pixel_scale=DX, r0=R0, L0=L0, speeds=[25.0, 5.0], directions_deg=[0.0, 0.0],
+                fractions=[1.0, 0.0], dt=0.002, seed=11)
+    atm = FrozenFlowAtmosphere(**base, schedule=dict(at_step=40, speeds=[speed, 5.0], directions=[turn, 0.0]))
+    plain = FrozenFlowAtmosphere(**base)
+    phi, ref = frames(atm, 680), frames(plain, 41)
+    assert torch.equal(phi[:41], ref)                    # bit for bit before the change (frame 40 moves after)
+    assert atm.schedule.at(39).layers.directions == (0.0, 0.0) and atm.schedule.at(40).layers.directions[0] == turn
+    n = phi.shape[1]
+    for j in (1, 7, 30):                                  # 30 px: most of the window has entered since the turn
+        ys, xs = slice(max(0, j * dy), n + min(0, j * dy)), slice(max(0, j * dx), n + min(0, j * dx))
+        ya, xa = slice(max(0, -j * dy), n + min(0, -j * dy)), slice(max(0, -j * dx), n + min(0, -j * dx))
+        torch.testing.assert_close(phi[40 + j][ys, xs], phi[40][ya, xa], rtol=0, atol=1e-10)
+    # from 36 frames after the turn on every pixel of the window was extruded along the new direction, and the
+    # structure function at 1 px (exact for extruded pixels) stays the theory's on both axes: 600 frames, about
+    # 19 independent windows of 32 px (one window's D(1 px) scatters by about 25 %; seeds 11-12 give 0.94-1.05)
+    late = phi[80::4]
+    for d in ((late[:, 1:] - late[:, :-1]) ** 2).mean(), ((late[:, :, 1:] - late[:, :, :-1]) ** 2).mean():
+        assert float(d) == pytest.approx(von_karman_structure_function(DX, R0, L0), rel=0.15)
+
+
+def test_a_per_layer_change_needs_the_configured_layers_and_keeps_the_fractions():
+    layers = LayerProfile([7.5, 15.0], [0.0, 90.0], [0.5, 0.5])
+    with pytest.raises(ValueError, match="speeds"):
+        TurbulenceSchedule.from_mapping(R0, 0.0, dict(at_step=2, speeds=[1.0]), layers)
+    with pytest.raises(ValueError, match="layers"):
+        TurbulenceSchedule.from_mapping(R0, 0.0, dict(at_step=2, directions=[0.0, 0.0]))
+    with pytest.raises(ValueError, match="wind_scale"):
+        TurbulenceSchedule.from_mapping(R0, 0.0, dict(at_step=2, wind_scale=2.0, speeds=[1.0, 2.0]), layers)
+    with pytest.raises(ValueError, match="fractions"):
+        FrozenFlowAtmosphere(**GOOD, schedule=TurbulenceSchedule.change(
+            R0, 0.0, 2, layers=layers, new_layers=LayerProfile([7.5, 15.0], [0.0, 90.0], [0.4, 0.6])))
+    # a ramp turns each velocity vector along the straight line: halfway from (7.5, 0) to (0, 7.5) m/s
+    ramp = TurbulenceSchedule.from_mapping(R0, 0.0, dict(at_step=10, directions=[90.0, 90.0], ramp_steps=10), layers)
+    half = ramp.at(15).layers
+    assert half.speeds[0] == pytest.approx(7.5 / math.sqrt(2)) and half.directions[0] == pytest.approx(45.0)
+    assert half.speeds[1] == 15.0 and half.directions[1] == pytest.approx(90.0)
 
 
 def test_paper_configuration_smoke():

@@ -247,12 +247,18 @@ def test_failed_jobs_are_marked_on_the_loss_figure(tmp_path):
 @pytest.mark.parametrize("experiment, words", [
     ("nonstationary_sweep", "r0 0.525 -> 0.35 m, wind x1.5 at frame 1500"),
     ("nonstationary_drift_sweep", "r0 0.525 -> 0.35 m ramped over frames 0-4000"),
-    ("nonstationary_noise_sweep", "noise 0.1 -> 1 rad^2 per slope at frame 1500")])
+    ("nonstationary_noise_sweep", "noise 0.1 -> 1 rad^2 per slope at frame 1500"),
+    ("nonstationary atmosphere.change.wind_scale=null atmosphere.change.r0=null "
+     "atmosphere.change.speeds=[7.5,18.75,15] atmosphere.change.directions=[0,180,45]",
+     "layer 12.5 m/s at 90 deg -> 18.75 m/s at 180 deg at frame 1500"),
+    ("nonstationary atmosphere.change.directions=[0,90,-45]",
+     "r0 0.525 -> 0.35 m, wind x1.5, layer 15 m/s at 45 deg -> 22.5 m/s at -45 deg at frame 1500")])
 def test_the_change_is_described_from_the_run_config(experiment, words):
     from aotorch.config import compose
     from aotorch.report import describe_change
 
-    assert describe_change(compose([f"experiment={experiment}"])) == words
+    experiment, *overrides = experiment.split()
+    assert describe_change(compose([f"experiment={experiment}", *overrides])) == words
 
 
 def test_the_energy_figure_names_the_change_and_the_window(tmp_path):
@@ -279,3 +285,35 @@ def test_the_energy_figure_names_the_change_and_the_window(tmp_path):
     assert "noise 0.1 -> 1 rad^2 per slope at frame 1500" in title and "turbulence" not in title
     assert "trailing 50-frame mean" in title and "trailing 50-frame mean" in fig.axes[0].get_ylabel()
     pyplot().close(fig)
+
+
+def test_energy_against_noise_means_each_seed_once_with_the_reference_rows():
+    """One curve per law and model: the mean over distinct seeds at each noise level (a rerun of a seed, such as
+    the run that also wrote the reference rows, counts once), the min-max as bars, the reference rows as
+    horizontal lines at their mean over seeds; no figure with a single noise level."""
+    pytest.importorskip("matplotlib")
+    from aotorch.figures import energy_noise_figure, pyplot
+
+    def row(law, model, noise, seed, e, **more):
+        return {"telescope": "8m", "controller": law, "driving_noise": model, "noise_variance": noise, "seed": seed,
+                "coherent_energy": e, **more}
+
+    rows = [row("kf", "layered", 0.1, 0, 0.72), row("kf", "layered", 0.1, 1, 0.74), row("kf", "layered", 1.0, 0, 0.70),
+            row("kf", "frozen_flow", 0.1, 0, 0.68), row("kf", "frozen_flow", 1.0, 0, 0.58),
+            row("kf", "frozen_flow", 1.0, 0, 0.99, reference_fitting_limit=0.82,
+                reference_actuator_phase_minimum_variance=0.73),
+            row("kf", "frozen_flow", 1.0, 1, 0.60, reference_fitting_limit=0.84,
+                reference_actuator_phase_minimum_variance=0.75)]
+    fig = energy_noise_figure(rows)
+    ax = fig.axes[0]
+    curves = {bars.get_label(): bars.lines[0] for bars in ax.containers}
+    assert set(curves) == {"kf, model frozen_flow (2 seeds)", "kf, model layered (2 seeds)"}
+    layered, frozen = curves["kf, model layered (2 seeds)"], curves["kf, model frozen_flow (2 seeds)"]
+    assert list(layered.get_xdata()) == [0.1, 1.0] and list(layered.get_ydata()) == pytest.approx([0.73, 0.70])
+    assert list(frozen.get_ydata()) == pytest.approx([0.68, 0.59])          # 0.99: the seed-0 rerun, not counted
+    levels = sorted(line.get_ydata()[0] for line in ax.lines
+                    if "fit" in line.get_label() or "limit" in line.get_label())
+    assert levels == pytest.approx([0.74, 0.83])
+    assert ax.get_xscale() == "log"
+    pyplot().close(fig)
+    assert energy_noise_figure([r for r in rows if r["noise_variance"] == 1.0]) is None

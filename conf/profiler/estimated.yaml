@@ -1,4 +1,5 @@
 # Online identification of r0, the wind scale and the WFS noise variance from the POL slopes, and with
-# profiler.layers=true each layer's speed, direction and Cn2 fraction (aotorch/profiler.py: EstimatedProfiler,
-# TurbulenceEstimator, LayerVelocityEstimator). Fields: aotorch/config.py, ProfilerConfig.
+# profiler.layers (true by default with model=layered) each layer's speed, direction and Cn2 fraction
+# (aotorch/estimation/profilers.py: EstimatedProfiler; estimators.py, layers.py). Fields: aotorch/config.py,
+# ProfilerConfig.
 name: estimated
