@@ -221,6 +221,15 @@ class _StreamedLayer:
         lines = (self.screen if axis == 0 else self.screen.T)[slot::size].view(2, 2, size)
         lines.copy_(torch.roll(line, self.ring[1 - axis]))
 
+    def boil(self, z: torch.Tensor, b: float) -> None:
+        """S <- sqrt(1 - b) S + sqrt(b) z for the logical screen S and a fresh screen z [size, size] (logical
+        pixel (i, j) is physical ((ring_y + i) mod size, (ring_x + j) mod size) of the base block: z is rolled so)."""
+        size = self.size
+        block = self.screen[:size, :size]
+        block.mul_(math.sqrt(1.0 - b)).add_(torch.roll(z, (self.ring[0], self.ring[1]), (0, 1)), alpha=math.sqrt(b))
+        self.screen[size:, :size] = block
+        self.screen[:, size:] = self.screen[:, :size]
+
     def window(self, top: int, left: int, rows: int, cols: int) -> torch.Tensor:
         """View of the global block [top, top + rows) x [left, left + cols), inside the stored screen."""
         i = self.ring[0] + top - self.base[0]
@@ -314,6 +323,17 @@ class FrozenFlowAtmosphere:
           phase of the motion.
         * Changing r0 rescales the whole screen (exact, since L0 is fixed);
           the layers' pattern itself is not redrawn.
+        * Boiling (``boiling``: b_l per layer, the fraction of its variance
+          renewed per frame): after each frame the stored screen of layer l
+          becomes :math:`\sqrt{1 - b_l}\, S_l + \sqrt{b_l}\, Z`, Z a fresh
+          Von Karman screen of the stored size (cropped from a periodic
+          ``fft_size(2 M)`` grid, as the initial screens; two per FFT, from
+          the layer's own generator seeded from (seed, layer, 1)): each pixel
+          is a stationary AR(1) in time, correlation (1 - b_l)^(j / 2) after j
+          frames, with the layer's spatial statistics unchanged, so the
+          extrusion that conditions new lines on the stored ones still holds.
+          A layer with b_l = 0 is frozen and draws nothing; at b_l > 0 each
+          frame costs an FFT of the periodic grid per two frames.
         * Memory is constant in the run length (:func:`atmosphere_bytes`):
           4 M^2 pixels per layer (the doubled ring of
           :class:`_StreamedLayer`), A and B, and float64 build transients
@@ -332,11 +352,13 @@ class FrozenFlowAtmosphere:
     device, dtype : of the layers and of the frames (real floating dtype).
     schedule : None, a TurbulenceSchedule (its initial r0 must be ``r0``) or a mapping, see above.
     oversample : stored layer side / n_pix (>= 1).
+    boiling : None (frozen) or b_l in [0, 1) per layer, see the note.
     """
 
     def __init__(self, n_pix: int, pixel_scale: float, r0: float, L0: float, speeds, directions_deg,
                  fractions, dt: float, seed: int, device="cpu", dtype: torch.dtype = torch.float64,
-                 schedule: TurbulenceSchedule | Mapping | None = None, oversample: float = _OVERSAMPLE):
+                 schedule: TurbulenceSchedule | Mapping | None = None, oversample: float = _OVERSAMPLE,
+                 boiling=None):
         self.n_pix = integer("n_pix", n_pix, 1)
         self.pixel_scale = positive("pixel_scale", pixel_scale)
         self._r0 = positive("r0", r0)
@@ -362,6 +384,11 @@ class FrozenFlowAtmosphere:
                                                 f"{params.layers}")
         self.schedule = schedule
 
+        boiling = [0.0] * len(self.layers) if boiling is None else [float(b) for b in boiling]
+        if len(boiling) != len(self.layers) or any(not 0.0 <= b < 1.0 for b in boiling):
+            raise ArgumentError("boiling", f"must be one value in [0, 1) per layer ({len(self.layers)}), got "
+                                           f"{boiling}")
+        self.boiling = boiling
         self._velocity = [_pixel_velocity(v * self.dt / self.pixel_scale, d)
                           for v, d in zip(self.layers.speeds, self.layers.directions)]
         self._weights = [math.sqrt(c) for c in self.layers.fractions]
@@ -390,6 +417,10 @@ class FrozenFlowAtmosphere:
         # (row, col) pixels of each layer's move that its configured velocity at the wind scale did not make
         # (a per-layer change); +0.0 until then, so that the origins are bit for bit those of -v * path
         self._detour = [[0.0, 0.0] for _ in self._velocity]
+        self._boil = [None if b == 0 else
+                      torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, l, 1]).generate_state(1)[0]))
+                      for l, b in enumerate(self.boiling)]
+        self._boil_next = [None] * len(self.boiling)      # the second screen of the last FFT, per layer
         self._k = 0
 
     @property
@@ -406,6 +437,18 @@ class FrozenFlowAtmosphere:
         """Return to frame 0: re-seed and rebuild the initial layers, so the frames replay exactly."""
         if self._k > 0:
             self._build_layers()
+
+    def _fresh_screen(self, l: int) -> torch.Tensor:
+        """A new Von Karman screen [M, M] at the initial r0 for layer l's boiling (two per periodic FFT)."""
+        z = self._boil_next[l]
+        if z is None:
+            grid = fft_size(2 * self.size)
+            pair = periodic_screens(2, grid, grid, self.pixel_scale, self._r0, self.L0, self._boil[l])
+            pair = pair[:, :self.size, :self.size].to(device=self.device, dtype=self.dtype)
+            z, self._boil_next[l] = pair[0], pair[1]
+        else:
+            self._boil_next[l] = None
+        return z
 
     def _window_origins(self):
         """Global (row, col) of each layer's window origin at the current position, [layer][2] floats."""
@@ -448,6 +491,9 @@ class FrozenFlowAtmosphere:
             block = layer.window(iy, ix, n + 1, n + 1)
             along_x = torch.lerp(block[:, :-1], block[:, 1:], ox - ix)
             phi.add_(torch.lerp(along_x[:-1], along_x[1:], oy - iy), alpha=weight * gain)
+        for l, b in enumerate(self.boiling):
+            if b > 0:
+                self._layers[l].boil(self._fresh_screen(l), b)
         self._path += truth.wind_scale
         if truth.layers is not None:                   # each layer at its own velocity of frame k
             for l, (speed, direction) in enumerate(zip(truth.layers.speeds, truth.layers.directions)):

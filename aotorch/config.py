@@ -27,6 +27,7 @@ from .arguments import ArgumentError
 from .cache import USER_CACHE, USER_CACHE_DOC
 from .controllers import CONTROLLERS
 from .controllers.layered import layered_form
+from .estimation.layered import max_speed_cells
 from .estimation.models import DRIVING_NOISE
 from .estimation.samplers import SAMPLER_METHODS
 from .schema import ConfigError, bounded, check_ranges, described, field_docs, one_of, validate
@@ -134,6 +135,9 @@ class AtmosphereConfig:
                                       doc="wind direction per layer (deg from +x)")
     fractions: List[float] = bounded(None, 0, 1, factory=lambda: [MISSING], doc="relative Cn2 per layer")
     frequency: float = bounded(500.0, 1, 100_000, doc="loop frame rate (Hz)")
+    boiling: Optional[List[float]] = bounded(None, 0, 1, hi_open=True, doc="fraction of each layer's variance "
+                                                                          "renewed per frame (one entry per layer; "
+                                                                          "null: frozen layers)")
     change: Optional[ChangeConfig] = described(factory=ChangeConfig, doc="non-stationary event (experiment="
                                                                           "nonstationary; on the command line "
                                                                           "atmosphere.change={at_step:1000,r0:0.35} "
@@ -148,6 +152,9 @@ class AtmosphereConfig:
             self.prior()
         except ArgumentError as err:             # the layer profile is validated where it is built
             return [(f"atmosphere.{err.argument}", err.detail)]
+        if self.boiling is not None and len(self.boiling) != len(self.speeds):
+            return [("atmosphere.boiling", f"must have one entry per layer ({len(self.speeds)}), got "
+                                           f"{len(self.boiling)}")]
         return []
 
     def prior(self) -> TurbulencePrior:
@@ -219,10 +226,15 @@ class ModelConfig:
                                              "(profiler.layers, true by default with model=layered): use "
                                              "model.layers=null or profiler.layers=false")]
             cells = run.telescope.diameter / run.telescope.n_subaps / self.oversample
-            fastest = max((v for v, f in zip(atm.speeds, atm.fractions)), default=0.0) * atm.dt / cells
-            if fastest >= self.margin - 1:
+            change = atm.change
+            speeds = list(atm.speeds) if change is None else \
+                [v * max(1.0, change.wind_scale or 1.0) for v in atm.speeds] + list(change.speeds or [])
+            fastest = max(speeds, default=0.0) * atm.dt / cells
+            if fastest > max_speed_cells(self.margin):
                 return [("model.margin", f"must exceed 1 + the fastest layer's move per frame, {fastest:.3g} "
-                                         f"cells (model.oversample = {self.oversample}), got {self.margin}")]
+                                         f"cells (model.oversample = {self.oversample}"
+                                         f"{', atmosphere.change included' if change is not None else ''}), "
+                                         f"got {self.margin}")]
         if self.driving_noise == "frozen_flow" and not atm.prior().layers.moving:
             return [("model.driving_noise", "frozen_flow needs a moving layer (atmosphere.speeds > 0 with a "
                                             "fraction > 0); a static atmosphere has Q = 0: use model=ar1")]

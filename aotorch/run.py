@@ -63,7 +63,7 @@ def build_system(run: RunConfig) -> System:
         atmosphere = FrozenFlowAtmosphere(
             n_pix=geometry.n_pix, pixel_scale=geometry.pixel_scale, r0=a.r0, L0=a.L0, speeds=a.speeds,
             directions_deg=a.directions, fractions=a.fractions, dt=a.dt, seed=run.sim.seed, device=device,
-            dtype=dtype, schedule=schedule)
+            dtype=dtype, schedule=schedule, boiling=a.boiling)
     with arguments_of("sim", run.sim):
         cache = Cache(cache_directory(run.sim.cache_dir))
     with arguments_of("dm", run.dm):

@@ -580,6 +580,25 @@ def test_a_layer_that_turns_moves_along_its_new_velocity(turn, dy, dx):
         assert float(d) == pytest.approx(von_karman_structure_function(DX, R0, L0), rel=0.15)
 
 
+def test_boiling_renews_each_pixel_as_an_ar1_and_keeps_the_spatial_statistics():
+    # A static layer boiling at b = 0.1 per frame: phi_{k+j} = a^j phi_k + (independent of phi_k), a = sqrt(1 - b),
+    # so the regression of the 1-px differences g_{k+j} on g_k (small scales: many independent pixels; seeds 11-13
+    # within 0.008) is (1 - b)^(j / 2) (0.949, 0.768, 0.349 at j = 1, 5, 20). The fresh screens are FFT screens,
+    # whose structure function at 1 px is low by about 9 % (the Nyquist cut, class note): after 1200 frames the
+    # boiled screen has it too (0.91-0.92 of the theory, seeds 11-12). b = 0 draws nothing (the frozen frames).
+    b = 0.1
+    atm = single_layer(0.0, 0.0, boiling=[b])
+    phi = frames(atm, 1200)
+    g = phi[:, 1:] - phi[:, :-1]
+    for j in (1, 5, 20):
+        assert float((g[:-j] * g[j:]).sum() / (g[:-j] ** 2).sum()) == pytest.approx((1 - b) ** (j / 2), abs=0.02)
+    assert 0.85 < float((g ** 2).mean()) / von_karman_structure_function(DX, R0, L0) < 1.0
+    frozen, plain = single_layer(5.0, 30.0, boiling=[0.0]), single_layer(5.0, 30.0)
+    assert torch.equal(frames(frozen, 20), frames(plain, 20))
+    with pytest.raises(ValueError, match="boiling"):
+        single_layer(5.0, 30.0, boiling=[1.0])
+
+
 def test_a_per_layer_change_needs_the_configured_layers_and_keeps_the_fractions():
     layers = LayerProfile([7.5, 15.0], [0.0, 90.0], [0.5, 0.5])
     with pytest.raises(ValueError, match="speeds"):

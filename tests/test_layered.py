@@ -253,6 +253,12 @@ def test_letkf_domains_partition_the_analysed_cells(cache_dir):
     (["controller=kf", "model=layered", "model.layers=2", "profiler=estimated", "profiler.layers=true"],
      "model.layers"),
     (["controller=letkf", "model=layered", "model.oversample=8", "atmosphere.speeds=[7.5,12.5,100]"], "model.margin"),
+    # the estimated profiler fits each layer by default with model=layered; a change's speeds count for the margin
+    (["controller=kf", "model=layered", "model.layers=2", "profiler=estimated"], "model.layers"),
+    (["controller=letkf", "model=layered", "model.oversample=8",
+      "atmosphere.change={at_step:10,speeds:[7.5,12.5,100]}"], "model.margin"),
+    (["controller=kf", "model=layered", "model.layers=2", "atmosphere.change={at_step:10,directions:[0,180,45]}"],
+     "model.layers"),
 ])
 def test_bad_layered_configs_name_the_field(cache_dir, overrides, field):
     with pytest.raises(ConfigError, match=rf"^{field}"):

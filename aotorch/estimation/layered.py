@@ -109,6 +109,7 @@ class LayeredModel:
         self.n_layers = len(prior.layers)
         self.n_state = self.n_layers * N * N
         rc = np.stack(np.meshgrid(np.arange(N), np.arange(N), indexing="ij"), -1).reshape(-1, 2)
+        self._positions = (rc - M) / g                                        # [N^2, 2], cell_positions
         L0 = prior.L0
         unit = lambda dy, dx: von_karman_covariance(np.hypot(dy, dx), 1.0, L0)     # noqa: E731 (B_VK at r0 = 1 m)
         self.sampler = CirculantSampler.on_grid(rc, h, unit, L0, device, dtype, method)
@@ -147,15 +148,11 @@ class LayeredModel:
         self.velocity[np.abs(self.velocity) < 1e-12] = 0.0
         # the margin holds one frame's move below margin - 1 cells (module docstring); a profiler's estimate
         # beyond is held at that speed (the configured layers are checked before: ModelConfig.check)
-        limit = self.max_speed_cells()
+        limit = max_speed_cells(self.margin)
         self.velocity = np.clip(self.velocity, -limit, limit)
         c = np.asarray(layers.fractions) * self.scale * self.prior.r0 ** (-5.0 / 3.0)
         self.variance = c                                                        # c_l [L]
         self._amplitude = [math.sqrt(v) for v in c]
-
-    def max_speed_cells(self) -> float:
-        """The fastest move per frame (cells, per axis) the margin holds: margin - 1 less a rounding guard."""
-        return self.margin - 1 - 1e-9
 
     def target(self, params: TurbulenceParams) -> tuple[LayerProfile, float]:
         """(layers, scale) of the model for ``params``: its layers (estimated, or the prior's at the wind scale)
@@ -280,9 +277,7 @@ class LayeredModel:
 
     def cell_positions(self) -> np.ndarray:
         """[N^2, 2] (row, col) of each grid cell on the actuator grid, (i - M) / g (float): where it is seen."""
-        N, g, M = self.side, self.oversample, self.margin
-        rc = np.stack(np.meshgrid(np.arange(N), np.arange(N), indexing="ij"), -1).reshape(-1, 2)
-        return (rc - M) / g
+        return self._positions
 
     def analysed(self) -> np.ndarray:
         """Flat indices [n_a] (every layer, ascending) of the cells an analysis updates: those within one cell
@@ -301,6 +296,12 @@ class LayeredModel:
         return np.concatenate([l * N * N + one for l in range(self.n_layers)])
 
 
+def max_speed_cells(margin: int) -> float:
+    """The fastest move per frame (cells, per axis) a margin of M cells holds: M - 1 less a rounding guard (the
+    entering line and the two behind it outside the analysed cells, one frame's move ahead: module docstring)."""
+    return margin - 1 - 1e-9
+
+
 def grid_side(n_subaps: int, oversample: int, margin: int) -> int:
     """N = g n_subaps + 1 + 2 M: the cells on a side of a layer's grid (the actuator grid at h = d / g, plus M)."""
     return oversample * n_subaps + 1 + 2 * margin
@@ -313,4 +314,4 @@ def layered_bytes(n_subaps: int, oversample: int, margin: int, n_layers: int, me
     return element * (3 * n_layers * N * N * members + 4 * N * N) + 16 * members * 16 * N * N // 2
 
 
-__all__ = ["LayeredModel", "LayeredNoise", "grid_side", "layered_bytes"]
+__all__ = ["LayeredModel", "LayeredNoise", "grid_side", "layered_bytes", "max_speed_cells"]
