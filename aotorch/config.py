@@ -192,6 +192,11 @@ class DMConfig:
                                                                     "interpolate)")
 
 
+def _refines_velocities(run) -> bool:
+    """Whether the run's law refines the layered model's velocities (its layered form says so)."""
+    return getattr(layered_form(CONTROLLERS[run.controller.name].cls), "refines_velocities", False)
+
+
 @dataclass
 class ModelConfig:
     """``model=frozen_flow|ar1|layered``: the turbulence model the KF, ETKF and LETKF share (built once per run;
@@ -207,6 +212,20 @@ class ModelConfig:
     boiling: float = bounded(0.0, 0, 1, hi_open=True, doc="layered: fraction of a layer's variance renewed per frame")
     layers: Optional[int] = bounded(None, 1, 1000, doc="layered: the model carries the strongest this many of the "
                                                        "atmosphere's layers, fractions rescaled (null: all)")
+    refine: Optional[bool] = described(None, doc="layered: the layered KF refines each layer's velocity from its "
+                                                 "own j-frame forecasts of the slopes (null: on with "
+                                                 "profiler=estimated, whose velocities are a few degrees off)")
+    refine_window: int = bounded(300, 10, 10**6, doc="layered: frames over which the velocity refinement averages "
+                                                     "(and its time constant)")
+
+    def refines(self, run) -> bool:
+        """Whether the layered model's velocities are refined by the law: ``refine``, or (null) with the
+        estimated profiler on the layered KF (the one law that refines)."""
+        if self.driving_noise != "layered":
+            return False
+        if self.refine is not None:
+            return self.refine
+        return run.profiler.name == "estimated" and _refines_velocities(run)
 
     def check(self, run) -> list[tuple[str, str]]:
         if not CONTROLLERS[run.controller.name].cls.needs_model:
@@ -225,6 +244,11 @@ class ModelConfig:
                     return [("model.layers", "the estimated profiler fits every atmosphere layer "
                                              "(profiler.layers, true by default with model=layered): use "
                                              "model.layers=null or profiler.layers=false")]
+            if self.refine and not _refines_velocities(run):
+                laws = [name for name, law in CONTROLLERS.items()
+                        if getattr(layered_form(law.cls), "refines_velocities", False)]
+                return [("model.refine", f"refines the velocities of {', '.join(laws)} on the layered model, not "
+                                         f"of controller={run.controller.name}")]
             cells = run.telescope.diameter / run.telescope.n_subaps / self.oversample
             change = atm.change
             speeds = list(atm.speeds) if change is None else \

@@ -83,7 +83,8 @@ def build_turbulence_model(run: RunConfig, plant: Plant) -> TurbulenceModel:
         prior = dataclasses.replace(prior, layers=prior.layers.strongest(m.layers))
     with arguments_of("model", m):
         return build_model(m.driving_noise, plant.geometry, prior, m.ar1, m.horizon, plant.device,
-                           plant.dtype, m.sampler, oversample=m.oversample, margin=m.margin, boiling=m.boiling)
+                           plant.dtype, m.sampler, oversample=m.oversample, margin=m.margin, boiling=m.boiling,
+                           refine=m.refine_window if m.refines(run) else None)
 
 
 def build_profiler(run: RunConfig, system: System):

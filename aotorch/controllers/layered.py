@@ -21,7 +21,7 @@ import numpy as np
 import scipy.spatial
 import torch
 
-from ..estimation.layered import grid_side
+from ..estimation.layered import VelocityRefiner, grid_side
 from ..turbulence import TurbulenceParams
 from .base import Controller, PseudoOpenLoop
 from .etkf import ETKF, Forecast
@@ -179,6 +179,7 @@ class LayeredKF(Controller):
 
     name = "kf"
     needs_model = True
+    refines_velocities = True    # model.refine: the posterior mean's forecasts refine the velocities
     divergence_hint = "check wfs.noise_variance, controller.model_noise and the layered model (model.*)"
 
     def __init__(self, plant, cfg, *, model, seed=0):
@@ -186,6 +187,7 @@ class LayeredKF(Controller):
         self.model = model
         self.D = plant.fried.dense().to(plant.device, torch.float64)              # [p, n_act]
         self.pol = PseudoOpenLoop(plant)
+        self.refiner = VelocityRefiner(model, self.D, model.refine) if model.refine else None
         self.reset()
 
     @classmethod
@@ -205,6 +207,8 @@ class LayeredKF(Controller):
         self.x = torch.zeros(self.model.n_state, device=dev, dtype=torch.float64)
         self.P = self.model.prior_covariance().to(dev, torch.float64)
         self.pol.reset()
+        if self.refiner is not None:
+            self.refiner.reset()
         self.k = 0
         self.innovation_rms = torch.zeros((), device=dev, dtype=torch.float64)
         self.predicted_rms = torch.ones((), device=dev, dtype=torch.float64)
@@ -215,7 +219,10 @@ class LayeredKF(Controller):
                 "fit": ("command",)}
 
     def step(self, y: torch.Tensor) -> torch.Tensor:
-        self.analysis(self.pseudo_open_loop(y))
+        y_pol = self.pseudo_open_loop(y)
+        self.analysis(y_pol)
+        if self.refiner is not None:
+            self.refiner.observe(self.x, y_pol)
         self.forecast()
         u = self.command()
         self.pol.push(u)
@@ -260,7 +267,12 @@ class LayeredKF(Controller):
         self.set_noise_variance(params.noise_variance)
 
     def scalars(self) -> dict:
-        return {"innovation_rms": self.innovation_rms, "innovation_ratio": self.innovation_rms / self.predicted_rms}
+        out = {"innovation_rms": self.innovation_rms, "innovation_ratio": self.innovation_rms / self.predicted_rms}
+        if self.refiner is not None:               # the refined velocities (TensorBoard controller/layer<l>_*)
+            layers = self.model.refined_layers()
+            for l, (v, d) in enumerate(zip(layers.speeds, layers.directions)):
+                out[f"layer{l}_speed_model"], out[f"layer{l}_direction_model"] = v, d
+        return out
 
     def summary(self) -> dict:
         return {"model_noise": self.cfg.model_noise, **self.model.summary()}

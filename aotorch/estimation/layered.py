@@ -82,6 +82,7 @@ class LayeredModel:
     boiling : b, fraction of each layer's variance renewed per frame, in [0, 1).
     device, dtype : of the ensemble.
     method : sampler of the grid's prior (:class:`aotorch.estimation.samplers.CirculantSampler`).
+    refine : the window T (frames) of the law's :class:`VelocityRefiner`, or None (the profile's velocities).
 
     Attributes: ``side`` N, ``spacing`` h (m), ``n_layers`` L, ``n_state`` L N^2, ``shift`` f [L, 2] (cells,
     float64), ``velocity`` s [L, 2] (cells per frame), ``layers`` (the profile in force), ``scale`` (r0 / r0_prior)
@@ -92,8 +93,10 @@ class LayeredModel:
     layered = True
     a = 1.0          # no damping: the layers move, they do not decay (boiling aside)
 
+    ACCEPT = 0.25        # a profiler's velocity this close (relative) to a refined one does not replace it
+
     def __init__(self, geometry: Geometry, prior: TurbulencePrior, oversample: int, margin: int, boiling: float,
-                 device, dtype, method: str = "auto"):
+                 device, dtype, method: str = "auto", refine: int | None = None):
         if oversample < 1:
             raise ArgumentError("oversample", f"must be >= 1, got {oversample}")
         if margin < 4:
@@ -102,6 +105,9 @@ class LayeredModel:
             raise ArgumentError("boiling", f"must be in [0, 1), got {boiling}")
         self.geometry, self.prior = geometry, prior
         self.oversample, self.margin, self.boiling = int(oversample), int(margin), float(boiling)
+        if refine is not None and refine < 10:
+            raise ArgumentError("refine_window", f"must be >= 10 frames, got {refine}")
+        self.refine = refine                    # the refiner's window T (frames), None: the profile's velocities
         self.device, self.dtype = torch.device(device), dtype
         g, M = self.oversample, self.margin
         self.side = N = grid_side(geometry.n_subaps, g, M)
@@ -164,13 +170,35 @@ class LayeredModel:
         return abs(scale / self.scale - 1) > tolerance or layers.distance(self.layers) > tolerance
 
     def update(self, params: TurbulenceParams) -> None:
-        """The layers and r0 of ``params`` from the next frame on (the grid stays: the layers move at once)."""
+        """The layers and r0 of ``params`` from the next frame on (the grid stays: the layers move at once). With
+        ``refine``, a layer whose new velocity lies within ``ACCEPT`` (relative) of its refined one keeps the
+        refined one (:class:`VelocityRefiner`: better than a profiler's estimate that has not moved)."""
+        refined = self.velocity.copy()
         self._set(*self.target(params))
+        if self.refine:
+            new = self.velocity
+            keep = np.linalg.norm(new - refined, axis=1) <= self.ACCEPT * np.linalg.norm(new, axis=1)
+            self.velocity[keep] = refined[keep]
+
+    def nudge(self, step: np.ndarray) -> None:
+        """velocity += step [L, 2] (cells per frame), held within the margin's limit (:class:`VelocityRefiner`)."""
+        limit = max_speed_cells(self.margin)
+        self.velocity = np.clip(self.velocity + step, -limit, limit)
+
+    def refined_layers(self) -> LayerProfile:
+        """The layers at the model's velocities (refined or not): speeds (m/s) and directions (deg) of ``velocity``."""
+        v = self.velocity * self.spacing / self.prior.dt                               # (v_y, v_x) m/s
+        return LayerProfile(tuple(float(x) for x in np.hypot(v[:, 0], v[:, 1])),
+                            tuple(float(x) for x in np.degrees(np.arctan2(v[:, 0], v[:, 1]))), self.layers.fractions)
 
     def summary(self) -> dict:
-        return {"driving_noise": self.kind, "oversample": self.oversample, "margin": self.margin,
-                "boiling": self.boiling, "grid_side": self.side, "layered_state": self.n_state,
-                "sampler_clipped_fraction": self.sampler.clipped_fraction}
+        out = {"driving_noise": self.kind, "oversample": self.oversample, "margin": self.margin,
+               "boiling": self.boiling, "grid_side": self.side, "layered_state": self.n_state,
+               "sampler_clipped_fraction": self.sampler.clipped_fraction, "refine_window": self.refine}
+        if self.refine:
+            layers = self.refined_layers()
+            out.update(layer_speeds_model=list(layers.speeds), layer_directions_model=list(layers.directions))
+        return out
 
     # ------------------------------------------------------------------------------------- the ensemble
 
@@ -296,6 +324,110 @@ class LayeredModel:
         return np.concatenate([l * N * N + one for l in range(self.n_layers)])
 
 
+class VelocityRefiner:
+    r"""Each layer's velocity refined from the model's own forecasts (``model.refine``; the layered KF's).
+
+    The layered KF trusts what it saw hundreds of frames ago, so it needs the velocities to about a degree (8 m,
+    noise 1: 2 deg on the 12.5 m/s layer cost 2 % of E, the estimated profiler's 4-7 deg 12 %: docs/layered.md);
+    the profiler's lagged slope maps do not give that. A posterior mean x_{k-j} moved j frames at the velocities s
+    predicts the POL slopes of frame k:
+
+        r_k(s) = y_pol_k - D W_j(s) x_{k-j},    W_j(s): layer l read at q_l(a) = M + g a - f_l(k-j) - j s_l,
+
+    in the snapshot's own grid (q holds the j frames' whole-cell moves), over the slopes whose actuators read, on
+    every layer, only cells the snapshot's analysis updated (:meth:`LayeredModel.analysed`: the cells that
+    entered since are unknown to it). Gauss-Newton on the 2L velocity components (cells per frame), J_k =
+    d(D W_j(s) x_{k-j}) / ds by finite differences (``STEP``), the normal equations forgotten over T = ``window``
+    frames, and each frame a 1 / T share of the step:
+
+        H <- (1 - 1/T) H + J_k^T J_k,   b <- (1 - 1/T) b + J_k^T r_k(s),   s <- s + H^-1 b / T.
+
+    The lag j = round(3 d / (v_max dt)) (the fastest prior layer crosses 3 subapertures; at least 2 frames):
+    the longer the lag, the larger the displacement a velocity error makes, as long as the moved layers stay
+    in the pupil. The fixed point is the velocity that predicts the slopes best; a profiler's estimate within
+    ``ACCEPT`` of the refined velocity does not replace it (:meth:`LayeredModel.update`).
+
+    Parameters
+    ----------
+    model : the layered model whose ``velocity`` [L, 2] it refines (clipped to the margin's limit).
+    D : the Fried slopes of the actuator phases [p, n_act] (float64).
+    window : T (frames).
+    """
+
+    STEP = 1e-3          # cells per frame: the finite-difference step of J
+
+    def __init__(self, model: LayeredModel, D: torch.Tensor, window: int):
+        self.model, self.D, self.window = model, D, int(window)
+        prior = model.prior
+        fastest = max(prior.layers.speeds)
+        self.lag = max(2, round(3 * model.geometry.pitch / max(fastest * prior.dt, 1e-12)))
+        N = model.side
+        known = np.zeros(model.n_layers * N * N, dtype=bool)
+        known[model.analysed()] = True
+        self._known = known.reshape(model.n_layers, N, N)
+        self._support = (D != 0).cpu().numpy()                                  # [p, n_act]
+        self._cells = model.margin + model.oversample * model.geometry.actuator_rc.astype(float)   # [n_act, 2]
+        self.reset()
+
+    def reset(self) -> None:
+        L = self.model.n_layers
+        self.snapshots: list = []
+        self.H, self.b, self.frames = np.zeros((2 * L, 2 * L)), np.zeros(2 * L), 0
+
+    def _layer_phase(self, x: torch.Tensor, l: int, origin: np.ndarray, s: np.ndarray):
+        """Layer l of snapshot x read at q = cells - origin - j s: the phase [n_act] and whether its four cells
+        are known [n_act]."""
+        N = self.model.side
+        q = self._cells - origin - self.lag * s
+        i0 = np.floor(q).astype(np.int64)
+        inside = (i0 >= 0).all(1) & (i0 <= N - 2).all(1)
+        i0 = np.clip(i0, 0, N - 2)
+        t = torch.as_tensor(q - i0, dtype=x.dtype, device=x.device)
+        known = self._known[l]
+        ok = inside & known[i0[:, 0], i0[:, 1]] & known[i0[:, 0] + 1, i0[:, 1]] & known[i0[:, 0], i0[:, 1] + 1] \
+            & known[i0[:, 0] + 1, i0[:, 1] + 1]
+        grid = x[l * N * N:(l + 1) * N * N].view(N, N)
+        r, c = torch.as_tensor(i0[:, 0], device=x.device), torch.as_tensor(i0[:, 1], device=x.device)
+        ty, tx = t[:, 0], t[:, 1]
+        phase = ((1 - ty) * ((1 - tx) * grid[r, c] + tx * grid[r, c + 1])
+                 + ty * ((1 - tx) * grid[r + 1, c] + tx * grid[r + 1, c + 1]))
+        return phase, ok
+
+    def observe(self, x: torch.Tensor, y_pol: torch.Tensor) -> None:
+        """Frame k's posterior mean x [L N^2] (at the model's current shifts) and POL slopes y_pol [p]: one
+        Gauss-Newton accumulation against the snapshot of j frames before, then the velocity step."""
+        model = self.model
+        if len(self.snapshots) == self.lag:
+            snap, origin = self.snapshots.pop(0)
+            s = model.velocity
+            parts, ok = [], np.ones(len(self._cells), dtype=bool)
+            for l in range(model.n_layers):
+                phase, known = self._layer_phase(snap, l, origin[l], s[l])
+                parts.append(phase)
+                ok &= known
+            rows = ~self._support[:, ~ok].any(axis=1)                # slopes of predicted actuators only
+            if rows.sum() > 2 * model.n_layers:
+                rows_t = torch.as_tensor(rows, device=x.device)
+                D = self.D[rows_t]
+                base = sum(parts)
+                r = (y_pol[rows_t] - D @ base).cpu().numpy()
+                J = np.empty((int(rows.sum()), 2 * model.n_layers))
+                for l in range(model.n_layers):
+                    for axis in (0, 1):
+                        moved = s[l].copy()
+                        moved[axis] += self.STEP
+                        phase, _ = self._layer_phase(snap, l, origin[l], moved)
+                        J[:, 2 * l + axis] = (D @ (phase - parts[l])).cpu().numpy() / self.STEP
+                lam = 1.0 - 1.0 / self.window
+                self.H = lam * self.H + J.T @ J
+                self.b = lam * self.b + J.T @ r
+                self.frames += 1
+                if self.frames >= self.window // 4:
+                    step = np.linalg.lstsq(self.H, self.b, rcond=None)[0].reshape(-1, 2)
+                    model.nudge(step / self.window)
+        self.snapshots.append((x.clone(), model.shift.copy()))
+
+
 def max_speed_cells(margin: int) -> float:
     """The fastest move per frame (cells, per axis) a margin of M cells holds: M - 1 less a rounding guard (the
     entering line and the two behind it outside the analysed cells, one frame's move ahead: module docstring)."""
@@ -314,4 +446,4 @@ def layered_bytes(n_subaps: int, oversample: int, margin: int, n_layers: int, me
     return element * (3 * n_layers * N * N * members + 4 * N * N) + 16 * members * 16 * N * N // 2
 
 
-__all__ = ["LayeredModel", "LayeredNoise", "grid_side", "layered_bytes", "max_speed_cells"]
+__all__ = ["LayeredModel", "LayeredNoise", "VelocityRefiner", "grid_side", "layered_bytes", "max_speed_cells"]

@@ -271,12 +271,12 @@ MODELS: dict[str, type[TurbulenceModel]] = {"ar1": AR1Model, "frozen_flow": Froz
 
 def build_model(driving_noise: str, geometry: Geometry, prior: TurbulencePrior, ar1: float, horizon: int, device,
                 dtype, sampler: str = "auto", *, oversample: int = 2, margin: int = 2,
-                boiling: float = 0.0) -> TurbulenceModel | LayeredModel:
+                boiling: float = 0.0, refine: int | None = None) -> TurbulenceModel | LayeredModel:
     """The model ``driving_noise`` (``ar1`` | ``frozen_flow`` | ``layered``) for ``prior`` on ``geometry``;
-    ``oversample``, ``margin`` and ``boiling`` are the layered model's (:class:`LayeredModel`), ``ar1`` and
-    ``horizon`` the random walks'."""
+    ``oversample``, ``margin``, ``boiling`` and ``refine`` are the layered model's (:class:`LayeredModel`),
+    ``ar1`` and ``horizon`` the random walks'."""
     if driving_noise == "layered":
-        return LayeredModel(geometry, prior, oversample, margin, boiling, device, dtype, sampler)
+        return LayeredModel(geometry, prior, oversample, margin, boiling, device, dtype, sampler, refine)
     if driving_noise not in MODELS:
         raise ArgumentError("driving_noise", f"must be one of {', '.join(DRIVING_NOISE)}, got {driving_noise!r}")
     return MODELS[driving_noise](geometry, prior, ar1, horizon, device, dtype, sampler)
