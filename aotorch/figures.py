@@ -205,12 +205,7 @@ def loss_figure(rows: Sequence[Mapping], reference: str, failed: Sequence[Mappin
     colours = {}
     for key, label in zip(keys, curve_labels(keys, CURVE_KEYS)):
         m = sorted(curves[key])
-        loss = [np.asarray(curves[key][x]) for x in m]
-        mean = np.array([v.mean() for v in loss])
-        spread = np.array([[mean[i] - v.min(), v.max() - mean[i]] for i, v in enumerate(loss)]).T
-        seeds = max(len(v) for v in loss)
-        bars = ax.errorbar(m, 100 * mean, yerr=100 * spread, marker="o", capsize=3,
-                           label=label + (f" ({seeds} seeds)" if seeds > 1 else ""))
+        bars = _seed_curve(ax, m, [np.asarray(curves[key][x]) for x in m], label, scale=100)
         colours[key] = bars.lines[0].get_color()
     _mark_failed(ax, failed, colours)
     ax.axhline(0, color="0.5", linewidth=0.8)
@@ -219,12 +214,28 @@ def loss_figure(rows: Sequence[Mapping], reference: str, failed: Sequence[Mappin
     ax.set_xlabel("members m")
     ref = reference.upper()
     ax.set_ylabel(f"loss against the {ref}, (E_{ref} - E) / E_{ref} in %")
-    telescopes = ", ".join(sorted({str(k[CURVE_KEYS.index("telescope")]) for k in keys}))
-    ax.set_title(f"{telescopes}: mean over seeds, bars: min-max (rows.csv: {loss_key} as a fraction)", fontsize=9)
-    ax.legend(fontsize=8)
+    _finish(fig, ax, keys, CURVE_KEYS, f" (rows.csv: {loss_key} as a fraction)", legend=8)
+    return fig
+
+
+def _seed_curve(ax, x, values, label: str, scale: float = 1.0):
+    """One curve: at each x the mean of its values over seeds (``values``: an array per x) with their min-max as
+    error bars, times ``scale``; the label says how many seeds. Returns the errorbar container."""
+    mean = np.array([v.mean() for v in values])
+    spread = np.array([[mean[i] - v.min(), v.max() - mean[i]] for i, v in enumerate(values)]).T
+    seeds = max(len(v) for v in values)
+    return ax.errorbar(x, scale * mean, yerr=scale * spread, marker="o", capsize=3,
+                       label=label + (f" ({seeds} seeds)" if seeds > 1 else ""))
+
+
+def _finish(fig, ax, keys, names, note: str, legend: int) -> None:
+    """Title (the telescopes of the curves ``keys`` over ``names``, the seeds' statistics and ``note``), legend,
+    grid and layout."""
+    telescopes = ", ".join(sorted({str(k[names.index("telescope")]) for k in keys}))
+    ax.set_title(f"{telescopes}: mean over seeds, bars: min-max{note}", fontsize=9)
+    ax.legend(fontsize=legend)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    return fig
 
 
 # ------------------------------------------------------------------------------------- E against the noise
@@ -273,22 +284,13 @@ def energy_noise_figure(rows: Sequence[Mapping]):
     keys = sorted(curves, key=lambda k: tuple(str(v) for v in k))
     for key, label in zip(keys, curve_labels(keys, NOISE_CURVE_KEYS)):
         noise = sorted(curves[key])
-        values = [np.array(list(curves[key][x].values())) for x in noise]
-        mean = np.array([v.mean() for v in values])
-        spread = np.array([[mean[i] - v.min(), v.max() - mean[i]] for i, v in enumerate(values)]).T
-        seeds = max(len(v) for v in values)
-        ax.errorbar(noise, mean, yerr=spread, marker="o", capsize=3,
-                    label=label + (f" ({seeds} seeds)" if seeds > 1 else ""))
+        _seed_curve(ax, noise, [np.array(list(curves[key][x].values())) for x in noise], label)
     for (key, level), style in zip(reference_levels(rows).items(), ("--", ":")):
         ax.axhline(level, color="0.3", linestyle=style, linewidth=1.0, label=f"{REFERENCE_ROWS[key]}: {level:.4f}")
     ax.set_xscale("log")
     ax.set_xlabel("WFS noise variance (rad^2 per slope)")
     ax.set_ylabel("coherent energy E = exp(-sigma^2)")
-    telescopes = ", ".join(sorted({str(k[NOISE_CURVE_KEYS.index("telescope")]) for k in keys}))
-    ax.set_title(f"{telescopes}: mean over seeds, bars: min-max; lines: the reference rows", fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _finish(fig, ax, keys, NOISE_CURVE_KEYS, "; lines: the reference rows", legend=7)
     return fig
 
 

@@ -163,9 +163,9 @@ def test_controller_gain_matches_scipy(system, geom, D):
 # ---------------------------------------------------------------------------------------------------------------
 
 A_SIM = 0.98
-N_STEPS, BURN_IN = 20000, 1000
-CHAINS = 64             # independent chains for the Kalman statistics (chain 0 also drives the real controller)
-INT_CHAINS = 8          # chains the integrators run on
+N_STEPS, BURN_IN = 10000, 1000
+CHAINS = 128            # independent chains for the Kalman statistics (chain 0 also drives the real controller)
+INT_CHAINS = 16         # chains the integrators run on
 GAINS = np.linspace(0.05, 1.45, 15)
 BLOCK = 500             # steps of random numbers drawn at once
 
@@ -270,10 +270,10 @@ def test_real_controller_equals_oracle(lg_run):
 
 
 def test_empirical_prediction_error_matches_sigma_aug(lg_run):
-    """Mean |x_{k+1} - x_{k+1|k}|^2 over 20000 frames x 64 chains equals trace(Sigma_aug).
+    """Mean |x_{k+1} - x_{k+1|k}|^2 over 10000 frames x 128 chains equals trace(Sigma_aug).
 
     Tolerance: 4.5 times the exact standard deviation of the estimator (see _error_trace_sd). The unobservable
-    piston / waffle error decorrelates only as 0.98^h, so one chain gives ~7 % standard deviation; 64 chains bring
+    piston / waffle error decorrelates only as 0.98^h, so one chain gives ~7 % standard deviation; 128 chains over half the frames bring
     it to < 1 %, i.e. a tolerance of a few per cent. The seed is fixed, so the test is deterministic.
     """
     Sa, A1, H, C = lg_run["Sa"], lg_run["A1"], lg_run["H"], lg_run["C"]
