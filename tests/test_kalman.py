@@ -273,7 +273,7 @@ def test_empirical_prediction_error_matches_sigma_aug(lg_run):
     """Mean |x_{k+1} - x_{k+1|k}|^2 over 10000 frames x 128 chains equals trace(Sigma_aug).
 
     Tolerance: 4.5 times the exact standard deviation of the estimator (see _error_trace_sd). The unobservable
-    piston / waffle error decorrelates only as 0.98^h, so one chain gives ~7 % standard deviation; 128 chains over half the frames bring
+    piston / waffle error decorrelates only as 0.98^h, so one chain gives ~7 % standard deviation; 128 chains bring
     it to < 1 %, i.e. a tolerance of a few per cent. The seed is fixed, so the test is deterministic.
     """
     Sa, A1, H, C = lg_run["Sa"], lg_run["A1"], lg_run["H"], lg_run["C"]
