@@ -289,7 +289,7 @@ def test_memory_estimate_of_the_layered_kf_is_its_covariance(cache_dir):
 def test_the_refiner_finds_the_velocity_the_model_was_told_wrong():
     """One 12.5 m/s layer at 90 deg, the model told 97 deg (the estimated profiler's error on the weak layer at
     8 m): the velocity refiner (Gauss-Newton on the 60-frame forecast of the slopes from the posterior mean) brings
-    the model's velocity to the truth (measured: 0.2 deg after 700 frames); truth: the atmosphere's velocity.
+    the model's velocity to the truth (measured: 0.3 deg after 550 frames); truth: the atmosphere's velocity.
     Without it the model keeps 97 deg."""
     import dataclasses
 
@@ -306,7 +306,7 @@ def test_the_refiner_finds_the_velocity_the_model_was_told_wrong():
         built = build_run(cfg)
         model = built.model
         model.prior = dataclasses.replace(model.prior, layers=LayerProfile((12.5,), (97.0,), (1.0,)))
-        run_loop(built.system, built.controller, 700)
+        run_loop(built.system, built.controller, 550)
         truth = np.array([12.5 * DT / model.spacing, 0.0])               # (row, col) cells per frame: +y
         return np.linalg.norm(model.velocity[0] - truth) / np.linalg.norm(truth), built.controller
 
