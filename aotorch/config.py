@@ -111,16 +111,6 @@ class ChangeConfig:
                                      "directions): the model's layers are the atmosphere's")]
         return []
 
-    def layers(self, configured: LayerProfile) -> Optional[LayerProfile]:
-        """The layers after the change: the configured ones with the new speeds (or their speeds times
-        ``wind_scale``) and directions; None when the change sets neither speeds nor directions (the wind scale
-        alone then moves every layer)."""
-        if self.speeds is None and self.directions is None:
-            return None
-        speeds = self.speeds if self.speeds is not None else configured.scaled(self.wind_scale or 1.0).speeds
-        return LayerProfile(speeds, configured.directions if self.directions is None else self.directions,
-                            configured.fractions)
-
 
 @dataclass
 class AtmosphereConfig:
@@ -163,15 +153,8 @@ class AtmosphereConfig:
 
     def schedule(self, noise_variance: float) -> TurbulenceSchedule:
         """The true turbulence at each frame: the configured r0 and ``noise_variance`` (the WFS's), and the change."""
-        c = self.change
-        if c is None:
-            return TurbulenceSchedule.stationary(self.r0, noise_variance)
-        configured = self.prior().layers
-        new_layers = c.layers(configured)                 # a per-layer change holds the wind scale in its speeds
-        return TurbulenceSchedule.change(self.r0, noise_variance, c.at_step, new_r0=c.r0,
-                                         wind_scale=c.wind_scale if new_layers is None else None,
-                                         new_noise_variance=c.noise_variance, ramp_steps=c.ramp_steps,
-                                         layers=configured, new_layers=new_layers)
+        change = None if self.change is None else dataclasses.asdict(self.change)
+        return TurbulenceSchedule.from_mapping(self.r0, noise_variance, change, self.prior().layers)
 
 
 @dataclass
