@@ -196,8 +196,9 @@ class ModelConfig:
     layers: Optional[int] = bounded(None, 1, 1000, doc="layered: the model carries the strongest this many of the "
                                                        "atmosphere's layers, fractions rescaled (null: all)")
     refine: Optional[bool] = described(None, doc="layered: the layered KF refines each layer's velocity from its "
-                                                 "own j-frame forecasts of the slopes (null: on with "
-                                                 "profiler=estimated, whose velocities are a few degrees off)")
+                                                 "own j-frame forecasts of the slopes, and finds a layer that "
+                                                 "turned (null: on with profiler=estimated, whose velocities are a "
+                                                 "few degrees off and late after a turn)")
     refine_window: int = bounded(300, 10, 10**6, doc="layered: frames over which the velocity refinement averages "
                                                      "(and its time constant)")
 

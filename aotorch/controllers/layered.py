@@ -175,7 +175,8 @@ class LayeredKF(Controller):
 
     per frame about 2 n^2 n_act flop (n = L N^2: 5043 at 8 m with three layers, 1.2e10 flop) and 3 n^2 float64
     numbers, which is what confines it to 8 m (and 16 m with fewer cells). The layers and r0 follow the
-    turbulence parameters at once (a profiler's estimate moves the model; P stays)."""
+    turbulence parameters at once (a profiler's estimate moves the model; with ``model.refine`` its velocities
+    are proposals the refiner tests, :class:`VelocityRefiner`; P stays)."""
 
     name = "kf"
     needs_model = True
@@ -187,7 +188,7 @@ class LayeredKF(Controller):
         self.model = model
         self.D = plant.fried.dense().to(plant.device, torch.float64)              # [p, n_act]
         self.pol = PseudoOpenLoop(plant)
-        self.refiner = VelocityRefiner(model, self.D, model.refine) if model.refine else None
+        self.refiner = VelocityRefiner(model, self.D, model.refine, self.forget) if model.refine else None
         self.reset()
 
     @classmethod
@@ -250,6 +251,16 @@ class LayeredKF(Controller):
         self.innovation_rms = d.square().mean().sqrt()
         self.predicted_rms = S.diagonal().mean().sqrt()
 
+    def forget(self, l: int) -> None:
+        """Layer l back to its prior: x_l = 0, P_ll = c_l Sigma_h, its covariances with the other layers 0 (the
+        refiner moved its velocity: what it holds was estimated at the old one)."""
+        n2 = self.model.side ** 2
+        block = slice(l * n2, (l + 1) * n2)
+        self.x[block] = 0.0
+        self.P[block, :] = 0.0
+        self.P[:, block] = 0.0
+        self.P[block, block] = self.model.layer_covariance(l).to(self.P)
+
     def forecast(self) -> None:
         """x_{k+1}, P_{k+1} (LayeredModel.propagate; in place)."""
         self.model.propagate(self.x, self.P)
@@ -275,7 +286,10 @@ class LayeredKF(Controller):
         return out
 
     def summary(self) -> dict:
-        return {"model_noise": self.cfg.model_noise, **self.model.summary()}
+        out = {"model_noise": self.cfg.model_noise, **self.model.summary()}
+        if self.refiner is not None:
+            out["velocity_moves"] = self.refiner.moves      # the refiner's trackings and proposals that moved a layer
+        return out
 
 
 LAYERED_FORMS: dict[type, type] = {ETKF: LayeredETKF, LETKF: LayeredLETKF, KalmanFilter: LayeredKF}

@@ -93,8 +93,6 @@ class LayeredModel:
     layered = True
     a = 1.0          # no damping: the layers move, they do not decay (boiling aside)
 
-    ACCEPT = 0.25        # a profiler's velocity this close (relative) to a refined one does not replace it
-
     def __init__(self, geometry: Geometry, prior: TurbulencePrior, oversample: int, margin: int, boiling: float,
                  device, dtype, method: str = "auto", refine: int | None = None):
         if oversample < 1:
@@ -141,6 +139,7 @@ class LayeredModel:
         changed = hasattr(self, "layers") and (self.layers != self.prior.layers or self.scale != 1.0)
         self.shift = np.zeros((self.n_layers, 2))
         self._set(self.prior.layers, 1.0)
+        self.proposal = None                    # velocities [L, 2] a profiler proposed (with ``refine``)
         return changed
 
     def _set(self, layers: LayerProfile, scale: float) -> None:
@@ -171,14 +170,12 @@ class LayeredModel:
 
     def update(self, params: TurbulenceParams) -> None:
         """The layers and r0 of ``params`` from the next frame on (the grid stays: the layers move at once). With
-        ``refine``, a layer whose new velocity lies within ``ACCEPT`` (relative) of its refined one keeps the
-        refined one (:class:`VelocityRefiner`: better than a profiler's estimate that has not moved)."""
+        ``refine``, the velocities stay the refined ones and the new ones are a ``proposal`` that a layer takes
+        when it predicts the slopes better (:class:`VelocityRefiner`)."""
         refined = self.velocity.copy()
         self._set(*self.target(params))
         if self.refine:
-            new = self.velocity
-            keep = np.linalg.norm(new - refined, axis=1) <= self.ACCEPT * np.linalg.norm(new, axis=1)
-            self.velocity[keep] = refined[keep]
+            self.proposal, self.velocity = self.velocity, refined
 
     def nudge(self, step: np.ndarray) -> None:
         """velocity += step [L, 2] (cells per frame), held within the margin's limit (:class:`VelocityRefiner`)."""
@@ -253,9 +250,14 @@ class LayeredModel:
         """blockdiag(c_l Sigma_h) [L N^2, L N^2]: the layers independent, each the Von Karman covariance of its
         share of r0 on the grid (Sigma_h at r0 = 1 m, h |i - j| apart: the covariance the grid sampler draws,
         exact where it clips nothing, ``sampler_clipped_fraction`` in the summary)."""
+        return torch.block_diag(*[self.layer_covariance(l) for l in range(self.n_layers)])
+
+    def layer_covariance(self, l: int) -> torch.Tensor:
+        """c_l Sigma_h [N^2, N^2]: layer l's block of :meth:`prior_covariance` (whatever the grid's shift: the
+        prior is translation invariant)."""
         if self._unit is None:                                     # the grid sampler's exact covariance
             self._unit = self.sampler.covariance(self.dtype, self.device)
-        return torch.block_diag(*[c * self._unit for c in self.variance])
+        return self.variance[l] * self._unit
 
     def propagate(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The mean and covariance one frame later, the forecast of a Kalman filter on the layered state:
@@ -336,28 +338,59 @@ class VelocityRefiner:
 
     in the snapshot's own grid (q holds the j frames' whole-cell moves), over the slopes whose actuators read, on
     every layer, only cells the snapshot's analysis updated (:meth:`LayeredModel.analysed`: the cells that
-    entered since are unknown to it). Gauss-Newton on the 2L velocity components (cells per frame), J_k =
-    d(D W_j(s) x_{k-j}) / ds by finite differences (``STEP``), the normal equations forgotten over T = ``window``
-    frames, and each frame a 1 / T share of the step:
+    entered since are unknown to it); m_k(d), the mean of r_k^2 with layer l displaced by d, compared over the
+    same slopes, is the criterion of four rules:
 
-        H <- (1 - 1/T) H + J_k^T J_k,   b <- (1 - 1/T) b + J_k^T r_k(s),   s <- s + H^-1 b / T.
+    - refinement: Gauss-Newton on the 2L velocity components (cells per frame), J_k = d(D W_j(s) x_{k-j}) / ds by
+      finite differences (``STEP``), the normal equations forgotten over T = ``window`` frames, and each frame a
+      1 / T share of the step:
+
+          H <- (1 - 1/T) H + J_k^T J_k,   b <- (1 - 1/T) b + J_k^T r_k(s),   s <- s + H^-1 b / T;
+
+    - detection (a layer that turned, beyond Gauss-Newton's reach): each frame one layer l (in turn) is read at
+      every displacement d of a grid (half a subaperture apart, up to j ``SEARCH_SPEED`` x the fastest prior
+      layer's move), the others at j s; a layer is detected when, at two searches of l in a row, the best d at
+      least a subaperture from j s_l (with its parabola refinement, within a subaperture of the one before)
+      predicts the slopes better than both j s_l and layer l left out (predicted 0: a displacement that reads
+      cells the posterior hardly knows beats a wrong prediction, not the absence of one) by ``MARGIN``:
+      m_k(d) < (1 - MARGIN) min(m_k(j s_l), m_k(0)), all over the same slopes. The search waits T frames: before
+      the layers' relative motion has separated them, the posterior splits the observed sum between the layers
+      loosely, and a layer read at another layer's velocity can predict better;
+    - tracking: the snapshot of the detection (j frames old, taken before the turn it shows) is kept, and for
+      ``TRACK`` x j frames more the best displacement d_a of layer l at its age a (the others at a s) is found
+      the same way; after a turn d_a = d_0 + a v, so the least-squares slope of d_a against a is the new
+      velocity, free of the bias of a posterior estimated at the old one (a search on the posterior of the
+      frames after the turn finds about v + (a' / j) (v - s_l), a' the age of its information). A slope beyond
+      the refinement's reach, within the searched speeds and with the d_a on its line to half a subaperture
+      (rms) replaces s_l; then the normal equations start again, the law forgets layer l (``forget``: its
+      cells, estimated at the old velocity, would carry the wrong displacement into the forecasts) and the
+      searches wait j + T frames again (the snapshots refill; the forgotten layer's share of the slopes
+      settles between the layers);
+    - proposals (a profiler's estimate, :meth:`LayeredModel.update`): a layer's proposed velocity replaces s_l,
+      as a tracked one does, when it lies beyond the refinement's reach (a subaperture of displacement over j
+      frames; nearer, the refinement knows better than the profiler's maps) and passes the detection's test once.
 
     The lag j = round(3 d / (v_max dt)) (the fastest prior layer crosses 3 subapertures; at least 2 frames):
     the longer the lag, the larger the displacement a velocity error makes, as long as the moved layers stay
-    in the pupil. The fixed point is the velocity that predicts the slopes best; a profiler's estimate within
-    ``ACCEPT`` of the refined velocity does not replace it (:meth:`LayeredModel.update`).
+    in the pupil. The fixed point is the velocity that predicts the slopes best.
 
     Parameters
     ----------
     model : the layered model whose ``velocity`` [L, 2] it refines (clipped to the margin's limit).
     D : the Fried slopes of the actuator phases [p, n_act] (float64).
     window : T (frames).
+    forget : called with l when a tracking or a proposal moves layer l (the law forgets that layer's
+        estimate), or None.
     """
 
     STEP = 1e-3          # cells per frame: the finite-difference step of J
+    MARGIN = 0.1         # the relative drop of the misfit m_k a displacement needs (twice in a row to detect)
+    SEARCH_SPEED = 2.0   # the searched speeds: up to this times the fastest prior layer
+    OVERLAP = 0.5        # a velocity is compared over at least this share of the slopes predicted at s
+    TRACK = 0.5          # a detected layer is tracked over this times j frames more
 
-    def __init__(self, model: LayeredModel, D: torch.Tensor, window: int):
-        self.model, self.D, self.window = model, D, int(window)
+    def __init__(self, model: LayeredModel, D: torch.Tensor, window: int, forget=None):
+        self.model, self.D, self.window, self.forget = model, D, int(window), forget
         prior = model.prior
         fastest = max(prior.layers.speeds)
         self.lag = max(2, round(3 * model.geometry.pitch / max(fastest * prior.dt, 1e-12)))
@@ -366,45 +399,172 @@ class VelocityRefiner:
         known[model.analysed()] = True
         self._known = known.reshape(model.n_layers, N, N)
         self._support = (D != 0).cpu().numpy()                                  # [p, n_act]
+        self._support_f = torch.as_tensor(self._support.T, dtype=torch.float32, device=D.device)   # [n_act, p]
         self._cells = model.margin + model.oversample * model.geometry.actuator_rc.astype(float)   # [n_act, 2]
+        # the searched displacements: every half subaperture (g / 2 cells), within j SEARCH_SPEED v_max per j frames
+        self._half = model.oversample / 2
+        self._reach = min(self.SEARCH_SPEED * fastest * prior.dt / model.spacing, max_speed_cells(model.margin))
+        self.moves = 0
         self.reset()
 
     def reset(self) -> None:
         L = self.model.n_layers
         self.snapshots: list = []
         self.H, self.b, self.frames = np.zeros((2 * L, 2 * L)), np.zeros(2 * L), 0
+        self.seen, self.searches, self._found, self._track = 0, 0, [None] * L, None
+        self.model.proposal = None
 
-    def _layer_phase(self, x: torch.Tensor, l: int, origin: np.ndarray, s: np.ndarray):
-        """Layer l of snapshot x read at q = cells - origin - j s: the phase [n_act] and whether its four cells
-        are known [n_act]."""
+    def _disc(self, age: int) -> np.ndarray:
+        """[C, 2] displacements (cells) every half subaperture within ``age`` frames at the searched speeds."""
+        n = int(age * self._reach // self._half)
+        d = np.arange(-n, n + 1) * self._half
+        grid = np.stack(np.meshgrid(d, d, indexing="ij"), -1).reshape(-1, 2)
+        return grid[np.hypot(grid[:, 0], grid[:, 1]) <= age * self._reach]
+
+    def _read(self, x: torch.Tensor, l: int, origin: np.ndarray, shift: np.ndarray):
+        """Layer l of snapshot x read at q = cells - origin - d for the displacements d [C, 2] (cells): the phases
+        [C, n_act] and whether the four cells of each are known [C, n_act] (bilinear, in the snapshot's grid)."""
         N = self.model.side
-        q = self._cells - origin - self.lag * s
+        q = self._cells[None] - origin - np.atleast_2d(shift)[:, None, :]                 # [C, n_act, 2]
         i0 = np.floor(q).astype(np.int64)
-        inside = (i0 >= 0).all(1) & (i0 <= N - 2).all(1)
+        inside = (i0 >= 0).all(2) & (i0 <= N - 2).all(2)
         i0 = np.clip(i0, 0, N - 2)
         t = torch.as_tensor(q - i0, dtype=x.dtype, device=x.device)
+        r, c = i0[..., 0], i0[..., 1]
         known = self._known[l]
-        ok = inside & known[i0[:, 0], i0[:, 1]] & known[i0[:, 0] + 1, i0[:, 1]] & known[i0[:, 0], i0[:, 1] + 1] \
-            & known[i0[:, 0] + 1, i0[:, 1] + 1]
-        grid = x[l * N * N:(l + 1) * N * N].view(N, N)
-        r, c = torch.as_tensor(i0[:, 0], device=x.device), torch.as_tensor(i0[:, 1], device=x.device)
-        ty, tx = t[:, 0], t[:, 1]
-        phase = ((1 - ty) * ((1 - tx) * grid[r, c] + tx * grid[r, c + 1])
-                 + ty * ((1 - tx) * grid[r + 1, c] + tx * grid[r + 1, c + 1]))
+        ok = inside & known[r, c] & known[r + 1, c] & known[r, c + 1] & known[r + 1, c + 1]
+        grid = x[l * N * N:(l + 1) * N * N]
+        base = torch.as_tensor(r * N + c, device=x.device)
+        ty, tx = t[..., 0], t[..., 1]
+        phase = ((1 - ty) * ((1 - tx) * grid[base] + tx * grid[base + 1])
+                 + ty * ((1 - tx) * grid[base + N] + tx * grid[base + N + 1]))
         return phase, ok
 
+    def _parts(self, snap, origin, age: int):
+        """Every layer of a snapshot ``age`` frames old read at its displacement age s_l: (phases, known) lists."""
+        read = [self._read(snap, l, origin[l], age * self.model.velocity[l]) for l in range(self.model.n_layers)]
+        return [p[0] for p, _ in read], [o[0] for _, o in read]
+
+    def _misfit(self, snap, origin, parts, oks, l: int, shifts: np.ndarray, y_pol: torch.Tensor):
+        """(m_k(d) / m_k(s), m_k(d) / m_k(0)) [C] each: the mean squared residual of the slopes predicted with
+        layer l at each displacement d of ``shifts`` [C, 2] and the others as read (``parts``, ``oks``), over the
+        slopes of known actuators, against that of the parts as read and that of the others alone (layer l
+        predicted 0) over the same slopes (inf: fewer than ``OVERLAP`` of the slopes the parts predict, where
+        the comparison rests on too few)."""
+        phase, ok = self._read(snap, l, origin[l], shifts)
+        others = sum((parts[o] for o in range(self.model.n_layers) if o != l), torch.zeros_like(parts[l]))
+        ok = ok & np.logical_and.reduce(oks)          # and known as read: the residuals over the same slopes
+        bad = torch.as_tensor(~ok, dtype=torch.float32, device=self.D.device) @ self._support_f   # [C, p]
+        rows = (bad == 0).to(phase.dtype)
+        r2 = (y_pol[None] - (others + phase) @ self.D.T).square()                         # [C, p]
+        zero = y_pol - self.D @ others
+        r2_s, r2_0 = (zero - self.D @ parts[l]).square(), zero.square()                  # [p]
+        at_s = ~self._support[:, ~np.logical_and.reduce(oks)].any(axis=1)                 # [p]: the rows as read
+        count = rows.sum(1).cpu().numpy()
+        enough = (count > 2 * self.model.n_layers) & (count >= self.OVERLAP * at_s.sum())
+        tiny = torch.finfo(r2.dtype).tiny
+        sums = (r2 * rows).sum(1)
+        return tuple(np.where(enough, (sums / (rows @ r).clamp(min=tiny)).cpu().numpy(), np.inf) for r in (r2_s, r2_0))
+
+    def _best(self, snap, origin, parts, oks, l: int, shifts: np.ndarray, y_pol, keep=None):
+        """The displacement of ``shifts`` [C, 2] (among ``keep``) that predicts the slopes best, refined by a
+        parabola through its grid neighbours per axis, if it beats both the parts as read and layer l left out
+        by ``MARGIN`` (else None)."""
+        m, m0 = self._misfit(snap, origin, parts, oks, l, shifts, y_pol)
+        score = m if keep is None else np.where(keep, m, np.inf)
+        best = int(np.argmin(score))
+        if not max(m[best], m0[best]) < 1 - self.MARGIN:
+            return None
+        d = shifts[best].copy()
+        for axis in (0, 1):
+            near = [int(np.argmin(np.hypot(*(shifts - (shifts[best] + sign * self._half * np.eye(2)[axis])).T)))
+                    for sign in (-1, 1)]
+            lo, hi = m[near[0]], m[near[1]]
+            curve = lo + hi - 2 * m[best]
+            if np.isfinite(lo) and np.isfinite(hi) and curve > 0:
+                d[axis] += self._half * 0.5 * (lo - hi) / curve
+        return d
+
+    def _search(self, snap, origin, parts, oks, y_pol: torch.Tensor) -> None:
+        """One layer's detection (class docstring): twice in a row a displacement beyond the refinement's reach
+        predicts the slopes better, and the layer's tracking starts from this snapshot."""
+        model = self.model
+        l = self.searches % model.n_layers
+        self.searches += 1
+        shifts = self._disc(self.lag)
+        far = np.hypot(*(shifts - self.lag * model.velocity[l]).T) >= model.oversample
+        d = self._best(snap, origin, parts, oks, l, shifts, y_pol, far) if far.any() else None
+        found, self._found[l] = self._found[l], d
+        if d is not None and found is not None and np.hypot(*(found - d)) < model.oversample:
+            self._track = (l, snap, origin, self.lag, [])           # a clean snapshot: the change came since
+
+    def _follow(self, y_pol: torch.Tensor) -> None:
+        """One frame of a layer's tracking: the displacement d_k of layer l from the frozen snapshot that predicts
+        frame k best; after ``TRACK`` x j frames the velocity is the least-squares slope of d_k against the age."""
+        model = self.model
+        l, snap, origin, age, samples = self._track
+        age += 1
+        parts, oks = self._parts(snap, origin, age)
+        d = self._best(snap, origin, parts, oks, l, self._disc(age), y_pol)
+        if d is not None:
+            samples.append((age, d))
+        self._track = (l, snap, origin, age, samples)
+        if age < self.lag * (1 + self.TRACK):
+            return
+        self._track = None
+        if len(samples) < 3:
+            return
+        ages = np.array([a for a, _ in samples], dtype=float)
+        shifts = np.array([d for _, d in samples])
+        fit, residual, *_ = np.polyfit(ages, shifts, 1, full=True)          # fit [2 (slope, offset), 2 axes]
+        w = fit[0]
+        straight = np.sqrt(residual.sum() / len(samples)) < self._half     # d_a on a line, to half a subaperture
+        beyond = np.hypot(*(w - model.velocity[l])) * self.lag >= model.oversample    # the refinement's reach
+        if straight and np.hypot(*w) <= self._reach and beyond:
+            self._move(l, w)
+
+    def _move(self, l: int, c: np.ndarray) -> None:
+        """Layer l to the velocity c [2] (a tracking's or a proposal's): the normal equations start again, the law
+        forgets the layer and the searches wait j + T frames (class docstring)."""
+        model = self.model
+        model.nudge(np.where(np.arange(model.n_layers)[:, None] == l, c - model.velocity[l], 0.0))
+        self.H[:], self.b[:], self.frames = 0.0, 0.0, 0
+        self._found, self.moves = [None] * model.n_layers, self.moves + 1
+        if self.forget is not None:
+            self.forget(l)
+        self.snapshots, self.seen = [], 0                # the ring refills, then T frames before a search
+
+    def _proposals(self, snap, origin, parts, oks, y_pol: torch.Tensor) -> None:
+        """The layers whose proposed velocity (``model.proposal``) lies beyond the refinement's reach (a
+        subaperture of displacement over j frames) and predicts the slopes better take it (the search's test)."""
+        model = self.model
+        proposal, model.proposal = model.proposal, None
+        for l in range(model.n_layers):
+            s = model.velocity[l]
+            if np.hypot(*(proposal[l] - s)) * self.lag < model.oversample:
+                continue
+            m, m0 = self._misfit(snap, origin, parts, oks, l, self.lag * proposal[l][None], y_pol)
+            if max(m[0], m0[0]) < 1 - self.MARGIN:
+                self._move(l, proposal[l])
+
     def observe(self, x: torch.Tensor, y_pol: torch.Tensor) -> None:
-        """Frame k's posterior mean x [L N^2] (at the model's current shifts) and POL slopes y_pol [p]: one
-        Gauss-Newton accumulation against the snapshot of j frames before, then the velocity step."""
+        """Frame k's posterior mean x [L N^2] (at the model's current shifts) and POL slopes y_pol [p]: the
+        proposals, one layer's search and one Gauss-Newton accumulation against the snapshot of j frames before,
+        then the velocity step."""
         model = self.model
         if len(self.snapshots) == self.lag:
             snap, origin = self.snapshots.pop(0)
+            parts, oks = self._parts(snap, origin, self.lag)
+            if model.proposal is not None:
+                self._proposals(snap, origin, parts, oks, y_pol)
+            self.seen += 1
+            if self._track is not None:
+                self._follow(y_pol)
+            elif self.seen > self.window:              # the layers' split has settled (class docstring)
+                self._search(snap, origin, parts, oks, y_pol)
             s = model.velocity
-            parts, ok = [], np.ones(len(self._cells), dtype=bool)
-            for l in range(model.n_layers):
-                phase, known = self._layer_phase(snap, l, origin[l], s[l])
-                parts.append(phase)
-                ok &= known
+            parts, oks = self._parts(snap, origin, self.lag)
+            ok = np.logical_and.reduce(oks)
             rows = ~self._support[:, ~ok].any(axis=1)                # slopes of predicted actuators only
             if rows.sum() > 2 * model.n_layers:
                 rows_t = torch.as_tensor(rows, device=x.device)
@@ -416,8 +576,8 @@ class VelocityRefiner:
                     for axis in (0, 1):
                         moved = s[l].copy()
                         moved[axis] += self.STEP
-                        phase, _ = self._layer_phase(snap, l, origin[l], moved)
-                        J[:, 2 * l + axis] = (D @ (phase - parts[l])).cpu().numpy() / self.STEP
+                        phase, _ = self._read(snap, l, origin[l], self.lag * moved)
+                        J[:, 2 * l + axis] = (D @ (phase[0] - parts[l])).cpu().numpy() / self.STEP
                 lam = 1.0 - 1.0 / self.window
                 self.H = lam * self.H + J.T @ J
                 self.b = lam * self.b + J.T @ r

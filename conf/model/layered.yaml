@@ -5,5 +5,5 @@ driving_noise: layered
 oversample: 2              # grid cells per actuator pitch (h = d / 2: interpolation error in tests/test_layered.py)
 margin: 4                  # cells beyond the actuator grid on every side (analysed cells + 3 lines: LayeredModel.analysed)
 boiling: 0.0               # fraction of each layer's variance renewed per frame (0: the layers are frozen)
-refine: null               # the layered KF refines each layer's velocity from its own forecasts (null: with profiler=estimated)
+refine: null               # the layered KF refines each layer's velocity from its own forecasts and finds a turned layer (null: with profiler=estimated)
 refine_window: 300         # frames the refinement averages over (its time constant)
