@@ -453,13 +453,14 @@ class VelocityRefiner:
         the comparison rests on too few)."""
         phase, ok = self._read(snap, l, origin[l], shifts)
         others = sum((parts[o] for o in range(self.model.n_layers) if o != l), torch.zeros_like(parts[l]))
-        ok = ok & np.logical_and.reduce(oks)          # and known as read: the residuals over the same slopes
+        as_read = np.logical_and.reduce(oks)          # [n_act]: every layer known as read
+        ok = ok & as_read                             # and known as read: the residuals over the same slopes
         bad = torch.as_tensor(~ok, dtype=torch.float32, device=self.D.device) @ self._support_f   # [C, p]
         rows = (bad == 0).to(phase.dtype)
         r2 = (y_pol[None] - (others + phase) @ self.D.T).square()                         # [C, p]
         zero = y_pol - self.D @ others
         r2_s, r2_0 = (zero - self.D @ parts[l]).square(), zero.square()                  # [p]
-        at_s = ~self._support[:, ~np.logical_and.reduce(oks)].any(axis=1)                 # [p]: the rows as read
+        at_s = ~self._support[:, ~as_read].any(axis=1)                                   # [p]: the rows as read
         count = rows.sum(1).cpu().numpy()
         enough = (count > 2 * self.model.n_layers) & (count >= self.OVERLAP * at_s.sum())
         tiny = torch.finfo(r2.dtype).tiny
