@@ -286,6 +286,38 @@ def test_memory_estimate_of_the_layered_kf_is_its_covariance(cache_dir):
     assert "the KF Riccati solve" not in parts
 
 
+def test_the_refiner_finds_the_velocity_the_model_was_told_wrong():
+    """One 12.5 m/s layer at 90 deg, the model told 97 deg (the estimated profiler's error on the weak layer at
+    8 m): the velocity refiner (Gauss-Newton on the 60-frame forecast of the slopes from the posterior mean) brings
+    the model's velocity to the truth (measured: 0.3 deg after 550 frames) without a move (7 deg is within the
+    refinement's reach: no detection); truth: the atmosphere's velocity. Without it the model keeps 97 deg."""
+    import dataclasses
+
+    from aotorch.config import compose, parse_config
+    from aotorch.loop import run_loop
+    from aotorch.run import build_run
+
+    def run(refine):
+        cfg = parse_config(compose(["telescope.diameter=4", "telescope.n_subaps=8", "telescope.domains_per_side=1",
+                                    "atmosphere.speeds=[12.5]", "atmosphere.directions=[90]",
+                                    "atmosphere.fractions=[1]", "model=layered", "model.oversample=1",
+                                    "controller=kf", "noise=mid", f"model.refine={refine}",
+                                    "model.refine_window=100", "sim.cache_dir=null"]))
+        built = build_run(cfg)
+        model = built.model
+        model.prior = dataclasses.replace(model.prior, layers=LayerProfile((12.5,), (97.0,), (1.0,)))
+        run_loop(built.system, built.controller, 550)
+        truth = np.array([12.5 * DT / model.spacing, 0.0])               # (row, col) cells per frame: +y
+        return np.linalg.norm(model.velocity[0] - truth) / np.linalg.norm(truth), built.controller
+
+    told = 2 * math.sin(math.radians(7 / 2))                           # |v(97 deg) - v(90 deg)| / v: 0.122
+    error, law = run("false")
+    assert error == pytest.approx(told, rel=1e-9)
+    error, law = run("true")
+    assert law.refiner.lag == 60 and error < 0.03, error                # within 1.7 deg and 3 %
+    assert law.refiner.moves == 0
+
+
 def test_the_refiner_finds_the_velocity_of_a_layer_that_turned():
     """One 12.5 m/s layer at 90 deg that turns to 18.75 m/s at 180 deg at frame 180 (8 m, noise 0.1; far beyond the
     Gauss-Newton refinement's reach): the refiner detects it (a displacement of the layer beyond the refinement's
