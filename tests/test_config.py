@@ -50,7 +50,8 @@ def test_yaml_presets_declare_no_field_of_their_own():
 def test_every_registered_law_has_its_preset_and_composes():
     for name, law in CONTROLLERS.items():
         assert (Path(CONF_DIR) / "controller" / f"{name}.yaml").exists()
-        run = load_run("/tmp", [f"controller={name}", *T4])
+        state = ["model=layered"] if getattr(law.cls, "layered_only", False) else []
+        run = load_run("/tmp", [f"controller={name}", *state, *T4])
         assert isinstance(run.controller, law.schema) and run.controller.name == name
 
 

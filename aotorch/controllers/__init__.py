@@ -14,6 +14,7 @@ from .integrator import Integrator, IntegratorConfig
 from .kalman import KalmanFilter, KFConfig
 from .layered import layered_form
 from .letkf import LETKF, LETKFConfig
+from .lowrank import LowRankKF, LRKFConfig
 from .none import OpenLoop, OpenLoopConfig
 
 
@@ -28,6 +29,7 @@ CONTROLLERS: dict[str, Law] = {
     "kf": Law(KalmanFilter, KFConfig),
     "etkf": Law(ETKF, ETKFConfig),
     "letkf": Law(LETKF, LETKFConfig),
+    "lrkf": Law(LowRankKF, LRKFConfig),
 }
 
 

@@ -236,8 +236,13 @@ class LayeredKF(Controller):
 
     def analysis(self, y_pol: torch.Tensor) -> None:
         """x_k^a, P_k^a from x_k, P_k and y_pol [p] (class docstring; in place)."""
+        U = self.kalman_update(self.model.phase(self.P), y_pol)
+        self.P.addmm_(U.T, U, alpha=-1.0)
+
+    def kalman_update(self, V: torch.Tensor, y_pol: torch.Tensor) -> torch.Tensor:
+        """x_k^a from x_k, V = W P [n_act, n] and y_pol [p] (in place); returns U [n_act, n], the square root of
+        the update, U^T U = P H^T S^-1 H P (class docstring)."""
         D, phase = self.D, self.model.phase
-        V = phase(self.P)                                                          # W P [n_act, n]
         S = D @ phase(V.T.contiguous()) @ D.T                                      # D W P W^T D^T [p, p]
         S.diagonal().add_(self.r_var)
         L = torch.linalg.cholesky(S)
@@ -247,9 +252,9 @@ class LayeredKF(Controller):
         lam, E = torch.linalg.eigh(G.T @ G)                                        # D^T S^-1 D = E lam E^T
         U = (lam.clamp(min=0.0).sqrt()[:, None] * E.T) @ V                         # [n_act, n]: U^T U = P H^T S^-1 H P
         self.x.add_(V.T @ (G.T @ e))
-        self.P.addmm_(U.T, U, alpha=-1.0)
         self.innovation_rms = d.square().mean().sqrt()
         self.predicted_rms = S.diagonal().mean().sqrt()
+        return U
 
     def forget(self, l: int) -> None:
         """Layer l back to its prior: x_l = 0, P_ll = c_l Sigma_h, its covariances with the other layers 0 (the
@@ -296,5 +301,6 @@ LAYERED_FORMS: dict[type, type] = {ETKF: LayeredETKF, LETKF: LayeredLETKF, Kalma
 
 
 def layered_form(cls: type) -> type | None:
-    """The law class that runs ``cls``'s analysis on the layered state (None: it has none)."""
-    return LAYERED_FORMS.get(cls)
+    """The law class that runs ``cls``'s analysis on the layered state (None: it has none; a law that runs on the
+    layered state only is its own form)."""
+    return cls if getattr(cls, "layered_only", False) else LAYERED_FORMS.get(cls)

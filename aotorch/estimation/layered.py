@@ -231,6 +231,17 @@ class LayeredModel:
         self._step_shift()
         return X
 
+    def carry(self, X: torch.Tensor) -> torch.Tensor:
+        """X [L N^2, m] one frame later without draws (in place): X <- A_k X, the boiling's sqrt(1 - b) and every
+        whole-cell move of :meth:`plan` with its entering line A z; f_l += s_l. The forecast of a mean, and of a
+        factor G of a covariance G G^T (A_k G G^T A_k^T = (A_k G)(A_k G)^T)."""
+        if self.boiling > 0:
+            X.mul_(math.sqrt(1.0 - self.boiling))
+        for l, axis, toward in self.plan():
+            self._move(X, l, axis, toward, None)
+        self._step_shift()
+        return X
+
     def _move(self, X: torch.Tensor, l: int, axis: int, toward: int, xi: torch.Tensor | None) -> None:
         """One whole-cell move of layer l's grid in X [L N^2, m] (in place): roll, then the entering line
         A z (+ sqrt(c_l) B xi)."""
@@ -255,9 +266,14 @@ class LayeredModel:
     def layer_covariance(self, l: int) -> torch.Tensor:
         """c_l Sigma_h [N^2, N^2]: layer l's block of :meth:`prior_covariance` (whatever the grid's shift: the
         prior is translation invariant)."""
-        if self._unit is None:                                     # the grid sampler's exact covariance
+        return self.variance[l] * self.unit_covariance()
+
+    def unit_covariance(self) -> torch.Tensor:
+        """Sigma_h [N^2, N^2]: the Von Karman covariance of the grid's cells at r0 = 1 m (the grid sampler's
+        exact covariance; every layer's is c_l Sigma_h)."""
+        if self._unit is None:
             self._unit = self.sampler.covariance(self.dtype, self.device)
-        return self.variance[l] * self._unit
+        return self._unit
 
     def propagate(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The mean and covariance one frame later, the forecast of a Kalman filter on the layered state:
@@ -308,6 +324,29 @@ class LayeredModel:
     def cell_positions(self) -> np.ndarray:
         """[N^2, 2] (row, col) of each grid cell on the actuator grid, (i - M) / g (float): where it is seen."""
         return self._positions
+
+    def dwell(self) -> np.ndarray:
+        """[L N^2] for every cell, the frames its content will spend at the pupil's actuators from this frame on:
+        the content of cell q of layer l is at the actuator-grid point (q + f_l + t s_l - M) / g at frame t (s_l
+        its move per frame, in cells); counted at the nearest valid actuator every t_l = floor(1 / |s_l|)
+        frames (one cell's move; 1 at least) for the N samples of its crossing of the grid (a still layer: every
+        N frames, N samples)."""
+        N, g, M = self.side, self.oversample, self.margin
+        A = self.geometry.n_subaps + 1
+        valid = np.zeros((A, A), dtype=bool)
+        valid[tuple(self.geometry.actuator_rc.T)] = True
+        q = g * self._positions + M                                              # [N^2, 2] the cells' (row, col)
+        out = []
+        for l in range(self.n_layers):
+            s = self.velocity[l]
+            speed = math.hypot(*s)
+            t = N if speed == 0 else max(1, math.floor(1.0 / speed))
+            at = np.rint((q[None] + self.shift[l] + t * np.arange(N)[:, None, None] * s - M) / g).astype(int)
+            inside = ((at >= 0) & (at < A)).all(-1)                              # [N, N^2]
+            seen = np.zeros(inside.shape, dtype=bool)
+            seen[inside] = valid[at[inside][:, 0], at[inside][:, 1]]
+            out.append(t * seen.sum(0))
+        return np.concatenate(out).astype(float)
 
     def analysed(self) -> np.ndarray:
         """Flat indices [n_a] (every layer, ascending) of the cells an analysis updates: those within one cell

@@ -1,0 +1,144 @@
+"""``controller=lrkf``: the Kalman filter on the layered state with a low-rank posterior (``model=layered``).
+
+The layered KF (:class:`LayeredKF`) carries its covariance P [n, n] frame by frame; this law carries the prior
+minus a correction of rank r,
+
+    P_k = C - G_k G_k^T,   C = blockdiag(c_l Sigma_h) [n, n] (LayeredModel.prior_covariance),  G_k [n, r],
+
+with the layered KF's update, forecast and command:
+
+    update      V = W P = W C - (W G) G^T [n_act, n];  x^a = x + V^T D^T S^-1 d  and  U [n_act, n] with
+                U^T U = P H^T S^-1 H P  (LayeredKF.kalman_update),  so  P^a = C - G^a G^a^T,  G^a = [G, U^T];
+    truncation  B = G^a^T Omega G^a = E diag(beta) E^T,  G <- G^a E_r  (the r largest beta),
+                Omega = diag(1 + tau_c): tau_c the frames cell c's content will spend at the pupil's actuators
+                (LayeredModel.dwell): what the correction knows of cells that leave is dropped first;
+    forecast    x <- A_k x,  G <- A_k G  (LayeredModel.carry: the whole-cell moves, the entering lines A z,
+                the boiling's sqrt(1 - b));  C stays: the translation with its inflow keeps the prior,
+                A_k C A_k^T + Q_k = C (to 0.6 % of its largest entry over 400 frames at 8 m, the extrusion's
+                stencil; test_layered);
+    command     u_k = F W(f_{k+1} + s) x.
+
+Whatever the r, C - G G^T >= C - G^a G^a^T = P^a (the dropped columns G^a e_i (G^a e_i)^T are positive
+semidefinite): the carried covariance stays above the exact posterior of every frame's own prior, so the gain is
+a conservative one and, with the model right, the error covariance it leaves stays below C - G G^T <= C (the
+Joseph form: (I - K H) Pi (I - K H)^T + K R K^T <= P^a for Pi <= P and K the gain of P). The ensemble laws on
+the same state, whose sampled P can fall below the error's, diverge at m = 64-200 (docs/layered.md). At r >=
+the rank of every frame's G^a the law is the layered KF with P's prior kept at C.
+
+Per frame: the Gram B and G^a E_r, n (r + n_act)^2 flop each, and an eigh of r + n_act; V, n n_act r; memory
+n (r + n_act) for G^a and the unit covariance Sigma_h [N^2, N^2] shared by the layers (no n x n matrix).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..estimation.layered import grid_side
+from ..schema import bounded
+from ..turbulence import TurbulenceParams
+from .base import KalmanTypeConfig
+from .layered import LayeredKF
+
+
+@dataclass
+class LRKFConfig(KalmanTypeConfig):
+    """``controller=lrkf`` (with ``model=layered``)."""
+
+    name: str = "lrkf"
+    rank: int = bounded(197, 1, 10**6, doc="r, the columns of the posterior's correction G (P = C - G G^T)")
+
+    def check(self, run) -> list[tuple[str, str]]:
+        if run.model.driving_noise != "layered":
+            return [("model", f"controller=lrkf runs on the layered state: model=layered, got "
+                              f"model={run.model.driving_noise}")]
+        return super().check(run)
+
+
+def lrkf_bytes(n_subaps: int, oversample: int, margin: int, n_layers: int, n_act: int, rank: int) -> int:
+    """G^a and its product [n, r + n_act] (x 3), V [n_act, n] (x 2) and Sigma_h [N^2, N^2] (float64)."""
+    N2 = grid_side(n_subaps, oversample, margin) ** 2
+    n = n_layers * N2
+    return 8 * (3 * n * (rank + n_act) + 2 * n_act * n + N2 * N2)
+
+
+class LowRankKF(LayeredKF):
+    """The layered Kalman filter with P = C - G G^T, G [n, r] (module docstring)."""
+
+    name = "lrkf"
+    layered_only = True                 # its own form on the layered state (controllers.layered.layered_form)
+
+    @classmethod
+    def memory_bytes(cls, run, sizes, element):
+        t, mc, c = run.telescope, run.model, run.controller
+        return [("controller.rank", f"the correction G [n, {c.rank} + n_act] and its truncation",
+                 lrkf_bytes(t.n_subaps, mc.oversample, mc.margin, len(run.atmosphere.speeds), sizes.n_act, c.rank))]
+
+    def reset(self) -> None:
+        """x_0 = 0, G_0 = [] (P_0 = C), the configured layers and noise."""
+        self.model.reset()
+        self.set_noise_variance(self.plant.noise_variance)
+        dev = self.plant.device
+        self.unit = self.model.unit_covariance().to(dev, torch.float64)                   # Sigma_h
+        self.x = torch.zeros(self.model.n_state, device=dev, dtype=torch.float64)
+        self.G = torch.zeros(self.model.n_state, 0, device=dev, dtype=torch.float64)
+        self.pol.reset()
+        if self.refiner is not None:
+            self.refiner.reset()
+        self.k = 0
+        self.innovation_rms = torch.zeros((), device=dev, dtype=torch.float64)
+        self.predicted_rms = torch.ones((), device=dev, dtype=torch.float64)
+
+    def rows(self) -> torch.Tensor:
+        """V = W P = W C - (W G) G^T [n_act, n]: W C per layer, c_l times the bilinear read of Sigma_h's rows."""
+        m = self.model
+        idx, w = m.interpolation()                                                 # [n_act, 4 L]
+        n2, n_act = m.side ** 2, idx.shape[0]
+        V = torch.empty(n_act, m.n_state, device=self.x.device, dtype=torch.float64)
+        for l in range(m.n_layers):
+            cells = idx[:, 4 * l:4 * l + 4] - l * n2
+            read = self.unit.index_select(0, cells.reshape(-1)).view(n_act, 4, n2)
+            V[:, l * n2:(l + 1) * n2] = float(m.variance[l]) * (read * w[:, 4 * l:4 * l + 4, None]).sum(1)
+        return V.addmm_(m.phase(self.G), self.G.T, alpha=-1.0)
+
+    def analysis(self, y_pol: torch.Tensor) -> None:
+        """x_k^a from y_pol [p], then G <- the r leading columns of [G, U^T] in the dwell metric (in place)."""
+        U = self.kalman_update(self.rows(), y_pol)
+        Ga = torch.cat([self.G, U.T], 1)                                           # [n, r + n_act]
+        r = self.cfg.rank
+        if Ga.shape[1] > r:
+            omega = 1.0 + torch.as_tensor(self.model.dwell(), device=Ga.device, dtype=Ga.dtype)
+            _, E = torch.linalg.eigh(Ga.T @ (omega[:, None] * Ga))
+            Ga = Ga @ E[:, -r:]
+        self.G = Ga.contiguous()
+
+    def covariance(self) -> torch.Tensor:
+        """P = C - G G^T [n, n] (dense: for tests and diagnostics)."""
+        C = torch.block_diag(*[float(v) * self.unit for v in self.model.variance])
+        return C - self.G @ self.G.T
+
+    def forget(self, l: int) -> None:
+        """Layer l back to its prior: x_l = 0 and its rows of G 0 (P_ll = c_l Sigma_h, no covariance with the
+        other layers)."""
+        n2 = self.model.side ** 2
+        self.x[l * n2:(l + 1) * n2] = 0.0
+        self.G[l * n2:(l + 1) * n2] = 0.0
+
+    def forecast(self) -> None:
+        """x <- A_k x, G <- A_k G (LayeredModel.carry, one pass over both; in place)."""
+        XG = self.model.carry(torch.cat([self.x[:, None], self.G], 1))
+        self.x, self.G = XG[:, 0].contiguous(), XG[:, 1:].contiguous()
+
+    def turbulence_changed(self, params: TurbulenceParams) -> None:
+        """The model follows the parameters; a layer whose variance c_l changes scales its rows of G by
+        sqrt(c_l' / c_l), so that P = C' - G G^T = Lambda (C - G G^T) Lambda stays positive semidefinite."""
+        before = [float(v) for v in self.model.variance]
+        super().turbulence_changed(params)
+        n2 = self.model.side ** 2
+        for l, (old, new) in enumerate(zip(before, self.model.variance)):
+            if new != old and old > 0:
+                self.G[l * n2:(l + 1) * n2] *= math.sqrt(float(new) / old)
+
+    def summary(self) -> dict:
+        return {**super().summary(), "rank": self.cfg.rank}
