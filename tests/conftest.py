@@ -52,10 +52,17 @@ def load_run(cache_dir, overrides=()) -> RunConfig:
     return parse_config(compose([f"sim.cache_dir={cache_dir}", "sim.progress=false", *overrides]))
 
 
+def state_of(law: str) -> list[str]:
+    """The overrides a law needs beside ``controller=<law>``: ``model=layered`` for a law that runs on the layered
+    state only."""
+    from aotorch.controllers import CONTROLLERS
+    return ["model=layered"] if getattr(CONTROLLERS[law].cls, "layered_only", False) else []
+
+
 def with_controller(run: RunConfig, **fields) -> RunConfig:
     """``run`` with controller fields replaced (validated again)."""
     return parse_config(dataclasses.asdict(dataclasses.replace(run, controller=dataclasses.replace(run.controller,
                                                                                                   **fields))))
 
 
-__all__ = ["load_run", "with_controller", "build_run", "build_system", "REPO"]
+__all__ = ["load_run", "state_of", "with_controller", "build_run", "build_system", "REPO"]

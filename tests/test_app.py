@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import load_run
+from conftest import load_run, state_of
 
 from aotorch.run import run_experiment
 from aotorch.schema import ConfigError
@@ -375,7 +375,7 @@ def test_every_law_writes_the_same_hparams(tmp_path, default_run):
     from aotorch.controllers import CONTROLLERS
     from aotorch.run import hparams
 
-    runs = {law: load_run(tmp_path / "cache", [f"controller={law}"]) for law in CONTROLLERS}
+    runs = {law: load_run(tmp_path / "cache", [f"controller={law}", *state_of(law)]) for law in CONTROLLERS}
     keys = {law: set(hparams(run)) for law, run in runs.items()}
     assert all(k == keys["kf"] for k in keys.values())
     assert {"model.driving_noise", "model.ar1", "profiler", "dtype", "burn_in", "controller.gain",

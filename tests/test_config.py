@@ -8,7 +8,7 @@ import dataclasses
 from pathlib import Path
 
 import pytest
-from conftest import REPO, load_run
+from conftest import REPO, load_run, state_of
 from omegaconf import OmegaConf
 
 from aotorch.config import CONF_DIR, RunConfig, compose, law_config, parse_config
@@ -50,8 +50,7 @@ def test_yaml_presets_declare_no_field_of_their_own():
 def test_every_registered_law_has_its_preset_and_composes():
     for name, law in CONTROLLERS.items():
         assert (Path(CONF_DIR) / "controller" / f"{name}.yaml").exists()
-        state = ["model=layered"] if getattr(law.cls, "layered_only", False) else []
-        run = load_run("/tmp", [f"controller={name}", *state, *T4])
+        run = load_run("/tmp", [f"controller={name}", *state_of(name), *T4])
         assert isinstance(run.controller, law.schema) and run.controller.name == name
 
 

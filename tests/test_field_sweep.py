@@ -20,6 +20,7 @@ import math
 import typing
 
 import pytest
+from conftest import state_of
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -77,8 +78,8 @@ def _override(field, kind, value):
 def base_overrides(law: str, field: str) -> tuple[str, ...]:
     extra = ["experiment=nonstationary", "atmosphere.change.at_step=10"] if field.startswith("atmosphere.change") \
         else []
-    overrides = [f"controller={law}", "sim.progress=false", *T4, *extra]
-    if law in ("none", "integrator", "kf"):
+    overrides = [f"controller={law}", *state_of(law), "sim.progress=false", *T4, *extra]
+    if law in ("none", "integrator", "kf", "lrkf"):
         overrides.remove("controller.members=8")
     return tuple(overrides)
 

@@ -94,3 +94,15 @@ def test_lrkf_needs_the_layered_model(cache_dir):
     from conftest import load_run
     with pytest.raises(ConfigError, match=r"^model: controller=lrkf runs on the layered state"):
         load_run(cache_dir, ["controller=lrkf"])
+
+
+def test_memory_estimate_of_the_lrkf_has_no_n_by_n_matrix(cache_dir):
+    """controller=lrkf is estimated as the law that runs: G^a [n, r + n_act] and the unit covariance, not the
+    layered KF's 3 n^2 (8 m, oversample 1: n = 1875)."""
+    from conftest import load_run
+
+    from aotorch.memory import run_estimate
+    run = load_run(cache_dir, ["controller=lrkf", "model=layered", "model.oversample=1", "sim.steps=2"])
+    parts = {field: size for field, _, size in run_estimate(run)}
+    assert "controller.rank" in parts and "model.oversample" not in parts
+    assert parts["controller.rank"] < 3 * 8 * 1875 ** 2 / 2

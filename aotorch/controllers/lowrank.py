@@ -72,8 +72,10 @@ class LowRankKF(LayeredKF):
     @classmethod
     def memory_bytes(cls, run, sizes, element):
         t, mc, c = run.telescope, run.model, run.controller
-        return [("controller.rank", f"the correction G [n, {c.rank} + n_act] and its truncation",
-                 lrkf_bytes(t.n_subaps, mc.oversample, mc.margin, len(run.atmosphere.speeds), sizes.n_act, c.rank))]
+        layers = len(run.atmosphere.speeds) if mc.layers is None else mc.layers
+        r = min(c.rank, layers * grid_side(t.n_subaps, mc.oversample, mc.margin) ** 2)
+        return [("controller.rank", f"the correction G [n, {r} + n_act] and its truncation",
+                 lrkf_bytes(t.n_subaps, mc.oversample, mc.margin, layers, sizes.n_act, r))]
 
     def reset(self) -> None:
         """x_0 = 0, G_0 = [] (P_0 = C), the configured layers and noise."""
@@ -106,7 +108,7 @@ class LowRankKF(LayeredKF):
         """x_k^a from y_pol [p], then G <- the r leading columns of [G, U^T] in the dwell metric (in place)."""
         U = self.kalman_update(self.rows(), y_pol)
         Ga = torch.cat([self.G, U.T], 1)                                           # [n, r + n_act]
-        r = self.cfg.rank
+        r = min(self.cfg.rank, self.model.n_state)                                # rank n: nothing dropped
         if Ga.shape[1] > r:
             omega = 1.0 + torch.as_tensor(self.model.dwell(), device=Ga.device, dtype=Ga.dtype)
             _, E = torch.linalg.eigh(Ga.T @ (omega[:, None] * Ga))
