@@ -26,10 +26,9 @@ def _pair(extra=()):
 
 @pytest.mark.parametrize("frames, extra", [(20, ("model.boiling=0.01",)), (60, ())])
 def test_the_untruncated_low_rank_kf_is_the_layered_kf(frames, extra):
-    """With r above every frame's rank (nothing truncated) the law is the layered KF: P = C - G G^T and x equal
-    its P and x to rounding; over 20 frames without a whole-cell move (boiling 0.01: (1 - b)(C - G G^T) + b C =
-    C - (1 - b) G G^T) on every cell, over 60 frames with 3 moves on the analysed cells (the margin's entering
-    lines differ: the extrusion keeps C to 0.5 % there, A C A^T + Q != C exactly)."""
+    """With r above every frame's rank (nothing truncated) the law is the layered KF: P = C_k - G G^T and x equal
+    its P and x to rounding on every cell, over 20 frames without a whole-cell move (boiling 0.01: (1 - b)(C_k -
+    G G^T) + b C_0) and over 60 frames with 3 moves (C_k carried by the moves, G by the mean's forecast)."""
     kf, lr = _pair(extra)
     gen = torch.Generator().manual_seed(5)
     moves = 0
@@ -38,11 +37,9 @@ def test_the_untruncated_low_rank_kf_is_the_layered_kf(frames, extra):
         moves += len(kf.model.plan())
         kf.step(y)
         lr.step(y)
-    assert (moves == 0) == (frames == 20) and moves in (0, 3)
-    rows = torch.arange(kf.model.n_state) if moves == 0 else torch.as_tensor(kf.model.analysed())
-    P = lr.covariance()[rows][:, rows]
-    torch.testing.assert_close(lr.x[rows], kf.x[rows], rtol=1e-9, atol=1e-9 * float(kf.x.abs().max()))
-    torch.testing.assert_close(P, kf.P[rows][:, rows], rtol=1e-9, atol=1e-9 * float(kf.P.abs().max()))
+    assert moves == (0 if frames == 20 else 3)
+    torch.testing.assert_close(lr.x, kf.x, rtol=1e-9, atol=1e-9 * float(kf.x.abs().max()))
+    torch.testing.assert_close(lr.covariance(), kf.P, rtol=1e-9, atol=1e-9 * float(kf.P.abs().max()))
 
 
 def test_the_truncation_keeps_the_best_rank_r_correction_and_stays_above_the_posterior():

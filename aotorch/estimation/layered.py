@@ -245,8 +245,12 @@ class LayeredModel:
     def _move(self, X: torch.Tensor, l: int, axis: int, toward: int, xi: torch.Tensor | None) -> None:
         """One whole-cell move of layer l's grid in X [L N^2, m] (in place): roll, then the entering line
         A z (+ sqrt(c_l) B xi)."""
+        self._move_layer(X.view(self.n_layers, self.side ** 2, X.shape[1])[l], l, axis, toward, xi)
+
+    def _move_layer(self, X: torch.Tensor, l: int, axis: int, toward: int, xi: torch.Tensor | None) -> None:
+        """The same move of one layer's rows X [N^2, m] (in place)."""
         N, m = self.side, X.shape[1]
-        grid = X.view(self.n_layers, N, N, m)[l]
+        grid = X.view(N, N, m)
         grid.copy_(torch.roll(grid, toward, dims=axis))
         flat = grid.view(N * N, m)
         z = flat.index_select(0, self._z[axis, toward])                               # [s, m]
@@ -266,14 +270,9 @@ class LayeredModel:
     def layer_covariance(self, l: int) -> torch.Tensor:
         """c_l Sigma_h [N^2, N^2]: layer l's block of :meth:`prior_covariance` (whatever the grid's shift: the
         prior is translation invariant)."""
-        return self.variance[l] * self.unit_covariance()
-
-    def unit_covariance(self) -> torch.Tensor:
-        """Sigma_h [N^2, N^2]: the Von Karman covariance of the grid's cells at r0 = 1 m (the grid sampler's
-        exact covariance; every layer's is c_l Sigma_h)."""
-        if self._unit is None:
+        if self._unit is None:                                     # the grid sampler's exact covariance
             self._unit = self.sampler.covariance(self.dtype, self.device)
-        return self._unit
+        return self.variance[l] * self._unit
 
     def propagate(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The mean and covariance one frame later, the forecast of a Kalman filter on the layered state:
@@ -295,6 +294,25 @@ class LayeredModel:
             P[new[:, None], new[None, :]] += self.variance[l] * self._BBt
         self._step_shift()
         return x, P
+
+    def propagate_prior(self, C: torch.Tensor) -> torch.Tensor:
+        """The prior's blocks C [L, N^2, N^2] one frame later (in place; the shifts are not stepped: call before
+        :meth:`carry`): per layer C_l <- M C_l M^T + c_l B B^T for each whole-cell move of :meth:`plan` and
+        C_l <- (1 - b) C_l + b c_l Sigma_h for the boiling; the layers stay independent. From C_l = c_l Sigma_h
+        this is the prior the model's own forecast keeps, A_k C A_k^T + Q_k (:meth:`propagate` without the data),
+        which the extrusion keeps equal to the Von Karman one only near the stencil (0.3 % of the actuators'
+        largest covariance after 400 frames at 8 m, test_layered)."""
+        if self.boiling > 0:
+            for l in range(self.n_layers):
+                C[l].mul_(1.0 - self.boiling).add_(self.layer_covariance(l).to(C), alpha=self.boiling)
+        for l, axis, toward in self.plan():
+            block = C[l]
+            self._move_layer(block, l, axis, toward, None)                           # M C
+            block.copy_(block.T.contiguous())                                        # (M C)^T = C M^T
+            self._move_layer(block, l, axis, toward, None)                           # M C M^T
+            new = self._new[axis, toward]
+            block[new[:, None], new[None, :]] += self.variance[l] * self._BBt
+        return C
 
     def interpolation(self, ahead: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """W(f + ahead s) as flat cell indices [n_act, 4 L] and weights [n_act, 4 L] (bilinear, per layer): the
