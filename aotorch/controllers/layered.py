@@ -206,13 +206,17 @@ class LayeredKF(Controller):
         self.set_noise_variance(self.plant.noise_variance)
         dev = self.plant.device
         self.x = torch.zeros(self.model.n_state, device=dev, dtype=torch.float64)
-        self.P = self.model.prior_covariance().to(dev, torch.float64)
+        self.reset_covariance()
         self.pol.reset()
         if self.refiner is not None:
             self.refiner.reset()
         self.k = 0
         self.innovation_rms = torch.zeros((), device=dev, dtype=torch.float64)
         self.predicted_rms = torch.ones((), device=dev, dtype=torch.float64)
+
+    def reset_covariance(self) -> None:
+        """P_0 = the layered prior [n, n]."""
+        self.P = self.model.prior_covariance().to(self.x.device, torch.float64)
 
     @classmethod
     def stages(cls) -> dict[str, tuple[str, ...]]:

@@ -81,21 +81,12 @@ class LowRankKF(LayeredKF):
         return [("controller.rank", f"the correction G [n, {r} + n_act] and its truncation",
                  lrkf_bytes(t.n_subaps, mc.oversample, mc.margin, layers, sizes.n_act, r))]
 
-    def reset(self) -> None:
-        """x_0 = 0, G_0 = [] (P_0 = C_0 = blockdiag(c_l Sigma_h)), the configured layers and noise."""
-        self.model.reset()
-        self.set_noise_variance(self.plant.noise_variance)
-        dev = self.plant.device
+    def reset_covariance(self) -> None:
+        """G_0 = [] and C_0,l = c_l Sigma_h: P_0 = C_0 = blockdiag(c_l Sigma_h)."""
+        dev = self.x.device
         self.C = torch.stack([self.model.layer_covariance(l) for l in range(self.model.n_layers)]).to(
             dev, torch.float64)                                                    # C_k,l [L, N^2, N^2]
-        self.x = torch.zeros(self.model.n_state, device=dev, dtype=torch.float64)
         self.G = torch.zeros(self.model.n_state, 0, device=dev, dtype=torch.float64)
-        self.pol.reset()
-        if self.refiner is not None:
-            self.refiner.reset()
-        self.k = 0
-        self.innovation_rms = torch.zeros((), device=dev, dtype=torch.float64)
-        self.predicted_rms = torch.ones((), device=dev, dtype=torch.float64)
 
     def rows(self) -> torch.Tensor:
         """V = W P = W C_k - (W G) G^T [n_act, n]: W C_k per layer, the bilinear read of C_k,l's rows."""
