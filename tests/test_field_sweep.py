@@ -79,7 +79,7 @@ def base_overrides(law: str, field: str) -> tuple[str, ...]:
     extra = ["experiment=nonstationary", "atmosphere.change.at_step=10"] if field.startswith("atmosphere.change") \
         else []
     overrides = [f"controller={law}", *state_of(law), "sim.progress=false", *T4, *extra]
-    if law in ("none", "integrator", "kf", "lrkf"):
+    if "members" not in {f.name for f in dataclasses.fields(CONTROLLERS[law].schema)}:
         overrides.remove("controller.members=8")
     return tuple(overrides)
 

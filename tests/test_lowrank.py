@@ -1,4 +1,4 @@
-"""controller=lrkf, the layered KF with P = C - G G^T, against independent truths: the layered KF (itself the
+"""controller=lrkf, the layered KF with P = C_k - G G^T, against independent truths: the layered KF (itself the
 dense textbook filter, test_layered), the optimal rank-r truncation (numpy's SVD), the frames a cell crosses the
 pupil (the chord of the actuator grid)."""
 from __future__ import annotations
@@ -44,7 +44,7 @@ def test_the_untruncated_low_rank_kf_is_the_layered_kf(frames, extra):
 
 def test_the_truncation_keeps_the_best_rank_r_correction_and_stays_above_the_posterior():
     """G <- G^a E_r: Omega^1/2 G G^T Omega^1/2 is the best rank-r approximation of Omega^1/2 G^a G^a^T Omega^1/2
-    (Eckart-Young: numpy's SVD of Omega^1/2 G^a), and C - G G^T - (C - G^a G^a^T) is positive semidefinite."""
+    (Eckart-Young: numpy's SVD of Omega^1/2 G^a), and C_k - G G^T - (C_k - G^a G^a^T) is positive semidefinite."""
     lr = small_case(None, controller="lrkf", extra=("controller.rank=12",)).controller
     lr.pol = _Identity()
     gen = torch.Generator().manual_seed(2)
@@ -94,8 +94,8 @@ def test_lrkf_needs_the_layered_model(cache_dir):
 
 
 def test_memory_estimate_of_the_lrkf_has_no_n_by_n_matrix(cache_dir):
-    """controller=lrkf is estimated as the law that runs: G^a [n, r + n_act] and the unit covariance, not the
-    layered KF's 3 n^2 (8 m, oversample 1: n = 1875)."""
+    """controller=lrkf is estimated as the law that runs: G^a [n, r + n_act] and the prior's L blocks [N^2, N^2],
+    not the layered KF's 3 n^2 (8 m, oversample 1: n = 1875)."""
     from conftest import load_run
 
     from aotorch.memory import run_estimate

@@ -50,7 +50,7 @@ class LRKFConfig(KalmanTypeConfig):
     """``controller=lrkf`` (with ``model=layered``)."""
 
     name: str = "lrkf"
-    rank: int = bounded(197, 1, 10**6, doc="r, the columns of the posterior's correction G (P = C - G G^T)")
+    rank: int = bounded(197, 1, 10**6, doc="r, the columns of the posterior's correction G (P = C_k - G G^T)")
 
     def check(self, run) -> list[tuple[str, str]]:
         if run.model.driving_noise != "layered":

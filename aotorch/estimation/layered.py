@@ -283,16 +283,14 @@ class LayeredModel:
         M (roll, entering line A z) maps P to M P M^T + c_l B B^T on the line's cells; boiling b maps P to
         (1 - b) P + b blockdiag(c_l Sigma_h). x [L N^2] and P [L N^2, L N^2] are updated in place; f_l += s_l."""
         if self.boiling > 0:
-            x.mul_(math.sqrt(1.0 - self.boiling))
             P.mul_(1.0 - self.boiling).add_(self.prior_covariance(), alpha=self.boiling)
         for l, axis, toward in self.plan():
-            self._move(x[:, None], l, axis, toward, None)
             self._move(P, l, axis, toward, None)                                     # M P
             P.copy_(P.T.contiguous())                                                # (M P)^T = P M^T
             self._move(P, l, axis, toward, None)                                     # M P M^T
             new = l * self.side ** 2 + self._new[axis, toward]
             P[new[:, None], new[None, :]] += self.variance[l] * self._BBt
-        self._step_shift()
+        self.carry(x[:, None])                                                       # x <- A_k x; f_l += s_l
         return x, P
 
     def propagate_prior(self, C: torch.Tensor) -> torch.Tensor:
