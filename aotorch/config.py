@@ -202,6 +202,10 @@ class ModelConfig:
     refine_window: int = bounded(300, 10, 10**6, doc="layered: frames over which the velocity refinement averages "
                                                      "(and its time constant)")
 
+    def carried_layers(self, run) -> int:
+        """The layers the layered model carries: ``layers``, or (null) every atmosphere layer."""
+        return len(run.atmosphere.speeds) if self.layers is None else self.layers
+
     def refines(self, run) -> bool:
         """Whether the layered model's velocities are refined by the law: ``refine``, or (null) with the
         estimated profiler on the layered KF (the one law that refines)."""

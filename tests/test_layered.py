@@ -284,6 +284,10 @@ def test_memory_estimate_of_the_layered_kf_is_its_covariance(cache_dir):
     parts = {what: size for _, what, size in run_estimate(run)}
     assert parts["the layered KF's covariance (3 layers)"] == 3 * 8 * 1875 ** 2
     assert "the KF Riccati solve" not in parts
+    two = load_run(cache_dir, ["controller=kf", "model=layered", "model.oversample=1", "model.layers=2",
+                               "sim.steps=2"])                   # the model's two layers, not the atmosphere's three
+    parts = {what: size for _, what, size in run_estimate(two)}
+    assert parts["the layered KF's covariance (2 layers)"] == 3 * 8 * (2 * 625) ** 2
 
 
 def test_the_refiner_finds_the_velocity_the_model_was_told_wrong():

@@ -173,9 +173,9 @@ class ETKF(Controller):
                 ensemble_bytes(s, c.members, element, local=cls.local_sizes(run), torus=torus))]
         mc = run.model
         if mc.driving_noise == "layered":
-            out.append(("model.oversample", f"the layered ensemble ({len(run.atmosphere.speeds)} layers)",
-                        layered_bytes(t.n_subaps, mc.oversample, mc.margin, len(run.atmosphere.speeds),
-                                      c.members, element)))
+            layers = mc.carried_layers(run)
+            out.append(("model.oversample", f"the layered ensemble ({layers} layers)",
+                        layered_bytes(t.n_subaps, mc.oversample, mc.margin, layers, c.members, element)))
         return out
 
     def set_noise_variance(self, noise_variance: float) -> None:

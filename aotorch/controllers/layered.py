@@ -194,8 +194,9 @@ class LayeredKF(Controller):
     @classmethod
     def memory_bytes(cls, run, sizes, element):
         t, mc = run.telescope, run.model
-        return [("model.oversample", f"the layered KF's covariance ({len(run.atmosphere.speeds)} layers)",
-                 layered_kf_bytes(t.n_subaps, mc.oversample, mc.margin, len(run.atmosphere.speeds)))]
+        layers = mc.carried_layers(run)
+        return [("model.oversample", f"the layered KF's covariance ({layers} layers)",
+                 layered_kf_bytes(t.n_subaps, mc.oversample, mc.margin, layers))]
 
     def set_noise_variance(self, noise_variance: float) -> None:
         self.r_var = noise_variance + self.cfg.model_noise

@@ -76,7 +76,7 @@ class LowRankKF(LayeredKF):
     @classmethod
     def memory_bytes(cls, run, sizes, element):
         t, mc, c = run.telescope, run.model, run.controller
-        layers = len(run.atmosphere.speeds) if mc.layers is None else mc.layers
+        layers = mc.carried_layers(run)
         r = min(c.rank, layers * grid_side(t.n_subaps, mc.oversample, mc.margin) ** 2)
         return [("controller.rank", f"the correction G [n, {r} + n_act] and its truncation",
                  lrkf_bytes(t.n_subaps, mc.oversample, mc.margin, layers, sizes.n_act, r))]

@@ -282,14 +282,13 @@ class LayeredModel:
         A_k the frame's whole-cell moves (:meth:`plan`) and boiling, Q_k their draws' covariance: each move
         M (roll, entering line A z) maps P to M P M^T + c_l B B^T on the line's cells; boiling b maps P to
         (1 - b) P + b blockdiag(c_l Sigma_h). x [L N^2] and P [L N^2, L N^2] are updated in place; f_l += s_l."""
+        n2 = self.side ** 2
         if self.boiling > 0:
-            P.mul_(1.0 - self.boiling).add_(self.prior_covariance(), alpha=self.boiling)
+            P.mul_(1.0 - self.boiling)
+            for l in range(self.n_layers):
+                P[l * n2:(l + 1) * n2, l * n2:(l + 1) * n2].add_(self.layer_covariance(l).to(P), alpha=self.boiling)
         for l, axis, toward in self.plan():
-            self._move(P, l, axis, toward, None)                                     # M P
-            P.copy_(P.T.contiguous())                                                # (M P)^T = P M^T
-            self._move(P, l, axis, toward, None)                                     # M P M^T
-            new = l * self.side ** 2 + self._new[axis, toward]
-            P[new[:, None], new[None, :]] += self.variance[l] * self._BBt
+            self._congruence(P, self._move, l, axis, toward, l * n2)
         self.carry(x[:, None])                                                       # x <- A_k x; f_l += s_l
         return x, P
 
@@ -304,13 +303,17 @@ class LayeredModel:
             for l in range(self.n_layers):
                 C[l].mul_(1.0 - self.boiling).add_(self.layer_covariance(l).to(C), alpha=self.boiling)
         for l, axis, toward in self.plan():
-            block = C[l]
-            self._move_layer(block, l, axis, toward, None)                           # M C
-            block.copy_(block.T.contiguous())                                        # (M C)^T = C M^T
-            self._move_layer(block, l, axis, toward, None)                           # M C M^T
-            new = self._new[axis, toward]
-            block[new[:, None], new[None, :]] += self.variance[l] * self._BBt
+            self._congruence(C[l], self._move_layer, l, axis, toward, 0)
         return C
+
+    def _congruence(self, P: torch.Tensor, move, l: int, axis: int, toward: int, offset: int) -> None:
+        """P <- M P M^T + c_l B B^T for one whole-cell move M of layer l (in place): P square and symmetric, its
+        rows those ``move`` (:meth:`_move` or :meth:`_move_layer`) moves, layer l's first at ``offset``."""
+        move(P, l, axis, toward, None)                                               # M P
+        P.copy_(P.T.contiguous())                                                    # (M P)^T = P M^T
+        move(P, l, axis, toward, None)                                               # M P M^T
+        new = offset + self._new[axis, toward]
+        P[new[:, None], new[None, :]] += self.variance[l] * self._BBt
 
     def interpolation(self, ahead: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """W(f + ahead s) as flat cell indices [n_act, 4 L] and weights [n_act, 4 L] (bilinear, per layer): the
@@ -610,6 +613,7 @@ class VelocityRefiner:
         model = self.model
         if len(self.snapshots) == self.lag:
             snap, origin = self.snapshots.pop(0)
+            s = model.velocity.copy()
             parts, oks = self._parts(snap, origin, self.lag)
             if model.proposal is not None:
                 self._proposals(snap, origin, parts, oks, y_pol)
@@ -618,8 +622,9 @@ class VelocityRefiner:
                 self._follow(y_pol)
             elif self.seen > self.window:              # the layers' split has settled (class docstring)
                 self._search(snap, origin, parts, oks, y_pol)
+            if not np.array_equal(s, model.velocity):    # a proposal or a tracking moved a layer
+                parts, oks = self._parts(snap, origin, self.lag)
             s = model.velocity
-            parts, oks = self._parts(snap, origin, self.lag)
             ok = np.logical_and.reduce(oks)
             rows = ~self._support[:, ~ok].any(axis=1)                # slopes of predicted actuators only
             if rows.sum() > 2 * model.n_layers:
