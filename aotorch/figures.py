@@ -163,7 +163,7 @@ def loss_curves(rows: Sequence[Mapping], loss_key: str) -> dict[tuple, dict[int,
     return curves
 
 
-LABEL_NAMES = {"noise_variance": "noise", "driving_noise": "model"}
+LABEL_NAMES = {"noise_variance": "noise", "driving_noise": "model", "rank": "r"}
 
 
 def curve_labels(keys: Sequence[tuple], names: Sequence[str]) -> list[str]:
@@ -240,7 +240,7 @@ def _finish(fig, ax, keys, names, note: str, legend: int) -> None:
 
 # ------------------------------------------------------------------------------------- E against the noise
 
-NOISE_CURVE_KEYS = ("telescope", "controller", "driving_noise", "members", "profiler")
+NOISE_CURVE_KEYS = ("telescope", "controller", "driving_noise", "members", "rank", "profiler")
 # the reference rows of a run (sim.reference_interval): no WFS, no noise, no delay; the same at every noise level
 REFERENCE_ROWS = {"reference_actuator_phase_minimum_variance": "actuator-phase oracle (minimum-variance fit)",
                   "reference_fitting_limit": "DM fitting limit"}
@@ -248,7 +248,7 @@ REFERENCE_ROWS = {"reference_actuator_phase_minimum_variance": "actuator-phase o
 
 def energy_noise_curves(rows: Sequence[Mapping]) -> dict[tuple, dict[float, dict]]:
     """{curve: {noise variance: {seed: E}}} of the rows with a coherent energy; a curve is one value of
-    NOISE_CURVE_KEYS (law, model, members, profiler); a seed counts once per point (a rerun, e.g. the one that
+    NOISE_CURVE_KEYS (law, model, members or rank, profiler); a seed counts once per point (a rerun, e.g. the one that
     also wrote the reference rows, does not weigh twice: the first row found wins)."""
     curves: dict[tuple, dict[float, dict]] = {}
     for r in rows:

@@ -28,7 +28,7 @@ import sys
 
 import numpy as np
 
-COLUMNS = ("telescope", "noise_variance", "controller", "members", "piston", "gain", "kf_mode", "ar1",
+COLUMNS = ("telescope", "noise_variance", "controller", "members", "rank", "piston", "gain", "kf_mode", "ar1",
            "driving_noise", "profiler", "seed", "steps", "coherent_energy", "residual_variance", "ms_per_step",
            "reference_actuator_phase_minimum_variance", "reference_actuator_phase_interpolate",
            "reference_fitting_limit")         # the reference rows, where a run has them (sim.reference_interval)
@@ -141,7 +141,7 @@ def why_no_loss(rows: list[dict], reference: str) -> str | None:
 def run_label(row: dict) -> str:
     """A run's law and what distinguishes it in a sweep ('kf retune', 'letkf m 64 piston none')."""
     parts = [row["controller"]]
-    for key, name in (("gain", "g"), ("kf_mode", ""), ("members", "m")):
+    for key, name in (("gain", "g"), ("kf_mode", ""), ("members", "m"), ("rank", "r")):
         if row.get(key) is not None:
             parts.append(f"{name} {row[key]}".strip())
     if row.get("piston") == "none":

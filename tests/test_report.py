@@ -317,3 +317,20 @@ def test_energy_against_noise_means_each_seed_once_with_the_reference_rows():
     assert ax.get_xscale() == "log"
     pyplot().close(fig)
     assert energy_noise_figure([r for r in rows if r["noise_variance"] == 1.0]) is None
+
+
+def test_energy_against_noise_keeps_the_ranks_of_lrkf_apart():
+    """Two lrkf ranks are two curves (r plays the ensemble size's part), each labelled with its r."""
+    pytest.importorskip("matplotlib")
+    from aotorch.figures import energy_noise_figure, pyplot
+    from aotorch.report import run_label
+
+    rows = [{"telescope": "8m", "controller": "lrkf", "driving_noise": "layered", "noise_variance": noise,
+             "seed": 0, "coherent_energy": e, "rank": rank}
+            for rank, es in ((64, (0.70, 0.61)), (197, (0.71, 0.67))) for noise, e in zip((0.1, 1.0), es)]
+    fig = energy_noise_figure(rows)
+    curves = {bars.get_label(): bars.lines[0] for bars in fig.axes[0].containers}
+    assert set(curves) == {"lrkf, r 64", "lrkf, r 197"}
+    assert list(curves["lrkf, r 197"].get_ydata()) == pytest.approx([0.71, 0.67])
+    assert run_label(rows[0]) == "lrkf r 64"
+    pyplot().close(fig)
