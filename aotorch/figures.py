@@ -220,12 +220,14 @@ def loss_figure(rows: Sequence[Mapping], reference: str, failed: Sequence[Mappin
 
 def _seed_curve(ax, x, values, label: str, scale: float = 1.0):
     """One curve: at each x the mean of its values over seeds (``values``: an array per x) with their min-max as
-    error bars, times ``scale``; the label says how many seeds. Returns the errorbar container."""
+    error bars, times ``scale``; the label says how many seeds ('1-3 seeds' where the points have different
+    counts). Returns the errorbar container."""
     mean = np.array([v.mean() for v in values])
     spread = np.array([[mean[i] - v.min(), v.max() - mean[i]] for i, v in enumerate(values)]).T
-    seeds = max(len(v) for v in values)
+    fewest, most = min(len(v) for v in values), max(len(v) for v in values)
+    seeds = f"{most}" if fewest == most else f"{fewest}-{most}"
     return ax.errorbar(x, scale * mean, yerr=scale * spread, marker="o", capsize=3,
-                       label=label + (f" ({seeds} seeds)" if seeds > 1 else ""))
+                       label=label + (f" ({seeds} seeds)" if most > 1 else ""))
 
 
 def _finish(fig, ax, keys, names, note: str, legend: int) -> None:

@@ -307,8 +307,8 @@ def test_energy_against_noise_means_each_seed_once_with_the_reference_rows():
     fig = energy_noise_figure(rows)
     ax = fig.axes[0]
     curves = {bars.get_label(): bars.lines[0] for bars in ax.containers}
-    assert set(curves) == {"kf, model frozen_flow (2 seeds)", "kf, model layered (2 seeds)"}
-    layered, frozen = curves["kf, model layered (2 seeds)"], curves["kf, model frozen_flow (2 seeds)"]
+    assert set(curves) == {"kf, model frozen_flow (1-2 seeds)", "kf, model layered (1-2 seeds)"}  # 2 at 0.1, 1 at 1
+    layered, frozen = curves["kf, model layered (1-2 seeds)"], curves["kf, model frozen_flow (1-2 seeds)"]
     assert list(layered.get_xdata()) == [0.1, 1.0] and list(layered.get_ydata()) == pytest.approx([0.73, 0.70])
     assert list(frozen.get_ydata()) == pytest.approx([0.68, 0.59])          # 0.99: the seed-0 rerun, not counted
     levels = sorted(line.get_ydata()[0] for line in ax.lines
