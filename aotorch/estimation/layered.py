@@ -288,7 +288,7 @@ class LayeredModel:
             for l in range(self.n_layers):
                 P[l * n2:(l + 1) * n2, l * n2:(l + 1) * n2].add_(self.layer_covariance(l).to(P), alpha=self.boiling)
         for l, axis, toward in self.plan():
-            self._congruence(P, self._move, l, axis, toward, l * n2)
+            self._congruence(P, l, axis, toward, l * n2)
         self.carry(x[:, None])                                                       # x <- A_k x; f_l += s_l
         return x, P
 
@@ -303,15 +303,16 @@ class LayeredModel:
             for l in range(self.n_layers):
                 C[l].mul_(1.0 - self.boiling).add_(self.layer_covariance(l).to(C), alpha=self.boiling)
         for l, axis, toward in self.plan():
-            self._congruence(C[l], self._move_layer, l, axis, toward, 0)
+            self._congruence(C[l], l, axis, toward, 0)
         return C
 
-    def _congruence(self, P: torch.Tensor, move, l: int, axis: int, toward: int, offset: int) -> None:
-        """P <- M P M^T + c_l B B^T for one whole-cell move M of layer l (in place): P square and symmetric, its
-        rows those ``move`` (:meth:`_move` or :meth:`_move_layer`) moves, layer l's first at ``offset``."""
-        move(P, l, axis, toward, None)                                               # M P
+    def _congruence(self, P: torch.Tensor, l: int, axis: int, toward: int, offset: int) -> None:
+        """P <- M P M^T + c_l B B^T for one whole-cell move M of layer l (in place): P square, symmetric and
+        contiguous, layer l's N^2 rows and columns from ``offset`` on (the full covariance, or one layer's block)."""
+        rows = P[offset:offset + self.side ** 2]                                     # layer l's rows (a view)
+        self._move_layer(rows, l, axis, toward, None)                                # M P
         P.copy_(P.T.contiguous())                                                    # (M P)^T = P M^T
-        move(P, l, axis, toward, None)                                               # M P M^T
+        self._move_layer(rows, l, axis, toward, None)                                # M P M^T
         new = offset + self._new[axis, toward]
         P[new[:, None], new[None, :]] += self.variance[l] * self._BBt
 
@@ -613,7 +614,7 @@ class VelocityRefiner:
         model = self.model
         if len(self.snapshots) == self.lag:
             snap, origin = self.snapshots.pop(0)
-            s = model.velocity.copy()
+            before = model.velocity.copy()
             parts, oks = self._parts(snap, origin, self.lag)
             if model.proposal is not None:
                 self._proposals(snap, origin, parts, oks, y_pol)
@@ -622,7 +623,7 @@ class VelocityRefiner:
                 self._follow(y_pol)
             elif self.seen > self.window:              # the layers' split has settled (class docstring)
                 self._search(snap, origin, parts, oks, y_pol)
-            if not np.array_equal(s, model.velocity):    # a proposal or a tracking moved a layer
+            if not np.array_equal(before, model.velocity):    # a proposal or a tracking moved a layer
                 parts, oks = self._parts(snap, origin, self.lag)
             s = model.velocity
             ok = np.logical_and.reduce(oks)
